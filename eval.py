@@ -1,0 +1,1123 @@
+"""eval.py: from a checkpoint to the numbers of the paper's tables, to pictures and to exports.
+
+The protocol (DESIGN.md sec. 7), for every scene of an evaluation index
+{scene name: {"context": [i, j, ...], "target": [k, ...]}}:
+
+  1. the model sees the context and target images and predicts every view's camera and the
+     context views' depth and 3D Gaussians (nas3r.py);
+  2. the targets are rendered with their *predicted* cameras, without test-time alignment
+     (render.py);
+  3. novel views: PSNR, SSIM (Wang et al. 2004) and LPIPS (Zhang et al. 2018) against the real
+     target images, all on images clipped to [0, 1];
+  4. pose: the relative pose of the last context view w.r.t. the first, predicted against ground
+     truth: rotation error, translation-direction error, their maximum, and its AUC at 5, 10 and
+     20 degrees (the protocol of SuperGlue, Sarlin et al. 2020, used on RE10K since);
+  5. depth, where the data has it: abs-rel and tau < 1.25 after per-image median scaling, since
+     predictions are only defined up to scale.
+
+Every number stands beside a baseline that needs no learning, which is what makes numbers from
+small scenes honest (FINDINGS.md): for pose the data's constant prior (identity rotation plus the
+training split's mean translation direction), for novel views the nearest context image copied
+as the "rendering", for depth a constant map. Where the index spans several frame gaps (or
+carries overlap labels) the table is repeated per bin. LPIPS needs pretrained VGG16 and LPIPS
+weights (find_lpips_weights says where they are looked for); without them it reads n/a, never
+a made-up number.
+
+Pictures: render | target | error strips, depth maps with a colour bar, predicted against
+ground-truth camera frustums (the paper's pose-trajectory figure) and a fly-through GIF along a
+camera path interpolated between the context cameras. Exports: the predicted Gaussians as a
+standard 3DGS .ply (Kerbl et al. 2023) and the predicted cameras as an instant-ngp
+transforms.json.
+
+    python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
+    python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
+    python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
+
+The first writes RUN/eval/metrics.json, a table per gap and pictures of 4 scenes; for the tiny
+preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU.
+
+Shapes and camera conventions (B, V, Vc, Vt, N, M, H, W; OpenCV c2w; K in pixels; wxyz
+quaternions; z-depth) are those written once in render.py's docstring.
+"""
+import argparse
+import dataclasses
+import importlib.util
+import json
+import math
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import matplotlib
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from matplotlib.figure import Figure
+
+import data
+import nas3r
+import render
+
+# ----------------------------------------------------------------------------- image metrics
+
+
+def _check_image_pair(pred, target, min_size=1):
+    if pred.dim() < 3 or pred.shape != target.shape:
+        raise ValueError(f"pred, target: expected two images of one shape (..., C, H, W), "
+                         f"got {tuple(pred.shape)} and {tuple(target.shape)}")
+    if min(pred.shape[-2:]) < min_size:
+        raise ValueError(f"pred, target: expected H, W >= {min_size}, got {tuple(pred.shape[-2:])}")
+
+
+def psnr(pred, target):
+    """Peak signal-to-noise ratio in dB for data range 1; identical images give +inf.
+
+    pred, target: (..., C, H, W). Returns (...), one value per image.
+    """
+    _check_image_pair(pred, target)
+    mse = (pred - target).square().mean(dim=(-3, -2, -1))  # (...)
+    return -10 * torch.log10(mse)
+
+
+def gaussian_window(size, sigma, like):
+    """Normalised 1D Gaussian of `size` taps centred on the middle one (scipy.ndimage's kernel)."""
+    x = torch.arange(size, device=like.device, dtype=like.dtype) - (size - 1) / 2
+    g = torch.exp(-x.square() / (2 * sigma**2))
+    return g / g.sum()
+
+
+def ssim(pred, target, window=11, sigma=1.5):
+    """Mean structural similarity (Wang et al. 2004, Eq. 13) for data range 1.
+
+    pred, target: (..., C, H, W). Returns (...), one value per image.
+    The definition of skimage's structural_similarity(gaussian_weights=True, sigma=1.5,
+    use_sample_covariance=False, data_range=1, channel_axis=...): local means, variances and
+    covariance under an 11-tap Gaussian window, C1 = 0.01^2, C2 = 0.03^2, and the SSIM map
+    averaged over channels and pixels. Borders: skimage filters with reflected borders and then
+    crops (window - 1) / 2 pixels from every side before averaging, so only pixels whose whole
+    window lies inside the image count; a 'valid' convolution computes exactly those pixels.
+    """
+    _check_image_pair(pred, target, min_size=window)
+    H, W = pred.shape[-2:]
+    x = pred.reshape(-1, 1, H, W)  # (B*C, 1, H, W): every channel on its own
+    y = target.reshape(-1, 1, H, W)
+    g = gaussian_window(window, sigma, pred)
+    moments = torch.cat([x, y, x * x, y * y, x * y])  # (5*B*C, 1, H, W)
+    moments = F.conv2d(moments, g.view(1, 1, 1, -1))  # separable window: rows ...
+    moments = F.conv2d(moments, g.view(1, 1, -1, 1))  # ... then columns, (5*B*C, 1, H-10, W-10)
+    mu_x, mu_y, xx, yy, xy = moments.chunk(5)
+    var_x, var_y, cov = xx - mu_x**2, yy - mu_y**2, xy - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    ssim_map = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)
+                / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2)))
+    return ssim_map.reshape(*pred.shape[:-3], -1).mean(-1)  # (..., C*H'*W') -> (...)
+
+
+# ----------------------------------------------------------------------------- LPIPS
+
+VGG16_FILE = "vgg16-397923af.pth"  # torchvision's ImageNet VGG16, its name in the torch hub cache
+LPIPS_LIN_FILE = "lpips_vgg_v0.1.pth"  # the lpips package's weights/v0.1/vgg.pth, renamed
+VGG16_LAYERS = (64, 64, "pool", 128, 128, "pool", 256, 256, 256, "pool",
+                512, 512, 512, "pool", 512, 512, 512)  # VGG16 "D" up to conv5_3 (Simonyan 2015)
+LPIPS_TAPS = (3, 8, 15, 22, 29)  # `features` indices of relu1_2, 2_2, 3_3, 4_3 and 5_3
+LPIPS_CHANNELS = (64, 128, 256, 512, 512)  # VGG16 width at each tap
+
+
+def vgg16_features():
+    """VGG16 conv layers up to relu5_3 with torchvision's indices (features.0 ... features.28)."""
+    layers, c_in = [], 3
+    for c in VGG16_LAYERS:
+        if c == "pool":
+            layers.append(nn.MaxPool2d(2, 2))
+        else:
+            layers += [nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU()]
+            c_in = c
+    return nn.Sequential(*layers)
+
+
+def _lpips_package_weights():
+    """weights/v0.1/vgg.pth of an installed `lpips` package, located without importing it."""
+    spec = importlib.util.find_spec("lpips")
+    if spec is None or spec.origin is None:
+        return None
+    return Path(spec.origin).parent / "weights" / "v0.1" / "vgg.pth"
+
+
+def find_lpips_weights(vgg_path=None, lin_path=None):
+    """Locate the two LPIPS weight files. Returns (vgg_file, lin_file, reason); reason is '' when
+    both exist, else a sentence saying what is missing, where it was looked for and what to do.
+
+    vgg_path: torchvision's VGG16 file, or a folder holding VGG16_FILE and LPIPS_LIN_FILE (or
+    the lpips package's name for it, vgg.pth). lin_path: the LPIPS v0.1 lin-layer file. Without
+    paths the torch hub cache is searched (torch.hub.get_dir()/checkpoints, which honours
+    TORCH_HOME), and for the lin layers also an installed `lpips` package. A path given but
+    absent is an error.
+    """
+    for arg, p in (("vgg_path", vgg_path), ("lin_path", lin_path)):
+        if p is not None and not Path(p).exists():
+            raise FileNotFoundError(f"LPIPS {arg}: no such file or folder: {p}")
+    hub = Path(torch.hub.get_dir()) / "checkpoints"
+    if vgg_path is not None and Path(vgg_path).is_dir():  # one folder holding both files
+        folder = Path(vgg_path)
+        vgg_candidates, lin_candidates = [folder / VGG16_FILE], [folder / LPIPS_LIN_FILE,
+                                                                  folder / "vgg.pth"]
+    else:
+        vgg_candidates = [Path(vgg_path) if vgg_path is not None else hub / VGG16_FILE]
+        lin_candidates = [hub / LPIPS_LIN_FILE, _lpips_package_weights()]
+    if lin_path is not None:
+        lin_candidates = [Path(lin_path)]
+    lin_candidates = [p for p in lin_candidates if p is not None]
+    vgg_file = next((p for p in vgg_candidates if p.is_file()), None)
+    lin_file = next((p for p in lin_candidates if p.is_file()), None)
+    missing = []
+    if vgg_file is None:
+        missing.append(f"VGG16 weights (looked for {', '.join(map(str, vgg_candidates))})")
+    if lin_file is None:
+        missing.append(f"LPIPS lin layers (looked for {', '.join(map(str, lin_candidates))})")
+    if not missing:
+        return vgg_file, lin_file, ""
+    return vgg_file, lin_file, (
+        f"LPIPS unavailable: missing {'; '.join(missing)}. Put torchvision's {VGG16_FILE} and "
+        f"the lpips package's weights/v0.1/vgg.pth (as {LPIPS_LIN_FILE}) into {hub}, or pass "
+        f"their folder")
+
+
+class LPIPS(nn.Module):
+    """LPIPS v0.1 distance with a VGG16 trunk (Zhang et al. 2018), frozen and differentiable.
+
+    Images in [0, 1] go to [-1, 1], are shifted and scaled by the LPIPS constants and pass through
+    VGG16 up to relu5_3. At the five taps the features are unit-normalised over channels, their
+    squared difference is weighted per channel by a learned 1x1 conv (the "lin" layers) and
+    averaged over space; the five numbers are summed. The parameters are frozen, gradients reach
+    the images: train.py uses it as a loss. Needs H, W >= 16 (four poolings before relu5_3).
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.features = vgg16_features()
+        self.lins = nn.ModuleList(nn.Conv2d(c, 1, 1, bias=False) for c in LPIPS_CHANNELS)
+        # ScalingLayer of LPIPS v0.1: the ImageNet mean/std expressed for inputs in [-1, 1]
+        self.register_buffer("shift", torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("scale", torch.tensor([0.458, 0.448, 0.450]).view(1, 3, 1, 1),
+                             persistent=False)
+        self.requires_grad_(False)
+        self.eval()
+
+    @classmethod
+    def load(cls, vgg_path=None, lin_path=None):
+        """The LPIPS module with pretrained weights, or None when they are absent (the reason:
+        find_lpips_weights(vgg_path, lin_path)[2]). Never a module with made-up weights."""
+        vgg_file, lin_file, reason = find_lpips_weights(vgg_path, lin_path)
+        if reason:
+            return None
+        module = cls()
+        module.load_weights(vgg_file, lin_file)
+        return module
+
+    def load_weights(self, vgg_file, lin_file):
+        """Load torchvision-format VGG16 (features.N.weight/bias) and lpips-format lin layers
+        (linI.model.1.weight, (1, C, 1, 1)); torch.load with weights_only=True runs no code."""
+        vgg = torch.load(vgg_file, map_location="cpu", weights_only=True)
+        lin = torch.load(lin_file, map_location="cpu", weights_only=True)
+        features = {k[len("features."):]: v for k, v in vgg.items() if k.startswith("features.")}
+        lins = {f"{i}.weight": lin.get(f"lin{i}.model.1.weight") for i in range(len(self.lins))}
+        try:
+            self.features.load_state_dict(features)
+        except RuntimeError as e:
+            raise ValueError(f"{vgg_file}: expected torchvision VGG16 weights: {e}") from None
+        if any(v is None for v in lins.values()):
+            raise ValueError(f"{lin_file}: expected lpips keys lin0.model.1.weight ... lin4, "
+                             f"got {sorted(lin)[:6]}")
+        try:
+            self.lins.load_state_dict(lins)
+        except RuntimeError as e:
+            raise ValueError(f"{lin_file}: lin-layer shapes do not match VGG16: {e}") from None
+
+    def forward(self, pred, target):
+        """pred, target: (..., 3, H, W) in [0, 1]. Returns the LPIPS distance (...)."""
+        _check_image_pair(pred, target, min_size=16)
+        lead, (H, W) = pred.shape[:-3], pred.shape[-2:]
+        x = torch.cat([pred.reshape(-1, 3, H, W), target.reshape(-1, 3, H, W)])  # (2B, 3, H, W)
+        x = ((2 * x - 1) - self.shift) / self.scale
+        lin_at = dict(zip(LPIPS_TAPS, self.lins))
+        dist = 0
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in lin_at:
+                # unit length over channels; vector_norm's gradient is 0, not NaN, at zero
+                f = x / (torch.linalg.vector_norm(x, dim=1, keepdim=True) + 1e-10)
+                f_pred, f_target = f.chunk(2)  # (B, C, h, w) each
+                dist = dist + lin_at[i]((f_pred - f_target).square()).mean(dim=(1, 2, 3))  # (B,)
+        return dist.reshape(lead)
+
+
+# ----------------------------------------------------------------------------- pose metrics
+
+
+def relative_pose(c2w, i=0, j=-1):
+    """Pose of view j in view i's frame, inv(c2w_i) c2w_j.  (..., V, 4, 4) -> (..., 4, 4)."""
+    return render.invert_rigid(c2w[..., i, :, :]) @ c2w[..., j, :, :]
+
+
+def _cpu64(x):
+    return x.detach().cpu().double()
+
+
+def rotation_error(R_pred, R_gt):
+    """Geodesic angle acos((tr(R_pred^T R_gt) - 1) / 2) in degrees.  (..., 3, 3) -> (...).
+
+    Computed in float64 on the CPU: acos near 1 needs the precision (and MPS has no float64).
+    """
+    R_pred, R_gt = _cpu64(R_pred), _cpu64(R_gt)
+    trace = (R_pred.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1)  # (...)
+    return torch.rad2deg(torch.acos(((trace - 1) / 2).clamp(-1, 1)))
+
+
+def translation_error(t_pred, t_gt, eps=1e-12):
+    """Angle between translation directions in degrees, folded to min(e, 180 - e).
+    (..., 3) -> (...), in float64 on the CPU.
+
+    Folding forgives a flipped sign (the RE10K protocol). A zero translation has no direction;
+    it scores 90 degrees, the worst folded angle, so predicting no motion can never score well.
+    """
+    t_pred, t_gt = _cpu64(t_pred), _cpu64(t_gt)
+    n_pred, n_gt = t_pred.norm(dim=-1), t_gt.norm(dim=-1)  # (...)
+    cos = (t_pred * t_gt).sum(-1) / (n_pred * n_gt).clamp_min(eps)
+    e = torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+    e = torch.minimum(e, 180 - e)
+    return torch.where((n_pred < eps) | (n_gt < eps), torch.full_like(e, 90.0), e)
+
+
+def pose_errors(c2w_pred, c2w_gt):
+    """Errors of the last view's pose relative to the first, in degrees (DESIGN.md sec. 7).
+
+    c2w_pred, c2w_gt: (..., V, 4, 4), V >= 2. Returns a dict of (...) tensors: "rot", "trans" and
+    "pose" = max(rot, trans). Invariant to a rigid transform of either trajectory and to scaling
+    its translations, as both are removed by the relative pose and the direction.
+    """
+    shape = c2w_pred.shape
+    if shape != c2w_gt.shape or len(shape) < 3 or shape[-3] < 2 or shape[-2:] != (4, 4):
+        raise ValueError(f"c2w_pred, c2w_gt: expected (..., V >= 2, 4, 4) each, "
+                         f"got {tuple(c2w_pred.shape)} and {tuple(c2w_gt.shape)}")
+    rel_pred, rel_gt = relative_pose(c2w_pred), relative_pose(c2w_gt)  # (..., 4, 4)
+    rot = rotation_error(rel_pred[..., :3, :3], rel_gt[..., :3, :3])
+    trans = translation_error(rel_pred[..., :3, 3], rel_gt[..., :3, 3])
+    return {"rot": rot, "trans": trans, "pose": torch.maximum(rot, trans)}
+
+
+def pose_auc(errors, thresholds=(5, 10, 20)):
+    """Area under the recall-vs-error curve up to each threshold, in percent.
+
+    errors: sequence or tensor of N pose errors in degrees (non-finite counts as a failure).
+    The curve: errors sorted, recall (i + 1) / N, with a leading (0, 0); integrated with the
+    trapezoid rule up to the threshold (where it is held flat) and divided by the threshold.
+    All errors zero give 100; all above the threshold give 0.
+    """
+    e = np.asarray(torch.as_tensor(errors, dtype=torch.float64).cpu(), dtype=np.float64).ravel()
+    if e.size == 0:
+        raise ValueError("errors: expected at least one pose error, got none")
+    e = np.sort(np.where(np.isfinite(e), e, np.inf))
+    recall = np.arange(1, e.size + 1) / e.size
+    e, recall = np.concatenate([[0.0], e]), np.concatenate([[0.0], recall])
+    aucs = []
+    for t in thresholds:
+        k = np.searchsorted(e, t)  # points with error < t (the leading 0 included)
+        x = np.concatenate([e[:k], [t]])
+        y = np.concatenate([recall[:k], [recall[k - 1]]])
+        aucs.append(float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(x)) / t * 100))
+    return aucs
+
+
+def mean_translation_direction(c2w):
+    """The pose prior's translation: the mean unit direction of the relative translation of the
+    last view in the first view's frame over S scenes.  c2w: (S, V, 4, 4). Returns (3,)."""
+    t = relative_pose(_cpu64(c2w))[:, :3, 3]  # (S, 3)
+    t = t[t.norm(dim=-1) > 1e-12]
+    if len(t) == 0:
+        raise ValueError("c2w: every relative translation is zero, the prior has no direction")
+    return F.normalize(F.normalize(t, dim=-1).mean(0), dim=0)
+
+
+def prior_c2w(direction, like):
+    """The pose prior as a two-view trajectory: view 0 at the identity, the last view with
+    identity rotation translated along `direction` (3,). Returns (2, 4, 4) like `like`."""
+    c2w = torch.eye(4, dtype=like.dtype, device=like.device).repeat(2, 1, 1)  # (2, 4, 4)
+    c2w[1, :3, 3] = direction.to(like)
+    return c2w
+
+
+# ----------------------------------------------------------------------------- depth metrics
+
+
+def depth_metrics(pred, gt, valid=None):
+    """Absolute relative error and inlier ratio tau after per-image median scaling.
+
+    pred, gt: (..., H, W) z-depth; valid: optional (..., H, W) bool, and only pixels with a finite
+    gt > 0 count. Each prediction is first multiplied by median(gt) / median(pred) over its valid
+    pixels (torch's median: the lower middle value for an even count), because depth is only
+    predicted up to scale. Returns (abs_rel (...), tau (...) in percent), with
+    abs_rel = mean |pred - gt| / gt and tau = % of pixels with max(pred / gt, gt / pred) < 1.25.
+    """
+    if pred.shape != gt.shape or pred.dim() < 2:
+        raise ValueError(f"pred, gt: expected depth maps of one shape (..., H, W), "
+                         f"got {tuple(pred.shape)} and {tuple(gt.shape)}")
+    ok = torch.isfinite(gt) & (gt > 0) & torch.isfinite(pred)
+    if valid is not None:
+        ok = ok & valid
+    nan = torch.full_like(gt, float("nan"))
+    p = torch.where(ok, pred, nan).flatten(-2)  # (..., H*W), invalid pixels as NaN
+    g = torch.where(ok, gt, nan).flatten(-2)
+    p = p * (g.nanmedian(-1).values / p.nanmedian(-1).values).unsqueeze(-1)
+    abs_rel = ((p - g).abs() / g).nanmean(-1)
+    inlier = (torch.maximum(p / g, g / p) < 1.25).to(p.dtype)
+    tau = torch.where(ok.flatten(-2), inlier, nan.flatten(-2)).nanmean(-1) * 100
+    return abs_rel, tau
+
+
+# ----------------------------------------------------------------------------- camera paths
+
+
+def rotmat_to_quat(R):
+    """wxyz unit quaternions from rotation matrices.  (..., 3, 3) -> (..., 4).
+
+    Each of the four rows below equals 4 q_k q for one component k (Shepperd 1978); the row with
+    the largest 4 q_k^2 is the best conditioned and is normalised.
+    """
+    m = R.unbind(-1)  # columns
+    m00, m10, m20 = m[0].unbind(-1)
+    m01, m11, m21 = m[1].unbind(-1)
+    m02, m12, m22 = m[2].unbind(-1)
+    rows = torch.stack([
+        torch.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+        torch.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+        torch.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+        torch.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+    ], -2)  # (..., 4, 4)
+    best = rows.diagonal(dim1=-2, dim2=-1).argmax(-1)  # (...)
+    q = rows.gather(-2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)  # (..., 4)
+    return F.normalize(q, dim=-1)
+
+
+def slerp(q0, q1, t):
+    """Spherical linear interpolation of unit quaternions (Shoemake 1985) along the shorter arc.
+
+    q0, q1: (4,); t: (T,) in [0, 1]. Returns (T, 4)."""
+    dot = (q0 * q1).sum()
+    q1 = torch.where(dot < 0, -q1, q1)  # q and -q are one rotation: take the shorter way
+    theta = torch.acos(dot.abs().clamp(max=1.0))
+    if theta < 1e-4:  # nearly equal: linear interpolation is exact to first order
+        return F.normalize(q0 + t[:, None] * (q1 - q0), dim=-1)
+    w0 = torch.sin((1 - t) * theta) / torch.sin(theta)  # (T,)
+    w1 = torch.sin(t * theta) / torch.sin(theta)
+    return w0[:, None] * q0 + w1[:, None] * q1
+
+
+def interpolate_cameras(c2w, n_frames):
+    """A closed fly-through path through the cameras c2w (V, 4, 4), in order and back.
+
+    The path parameter s(u) = (V - 1)(1 - cos 2 pi u) / 2 eases from camera 0 to camera V-1 and
+    back, so the GIF loops; between neighbouring cameras the rotation is slerped and the position
+    lerped. Returns (n_frames, 4, 4).
+    """
+    if c2w.dim() != 3 or c2w.shape[1:] != (4, 4) or len(c2w) < 2 or n_frames < 2:
+        raise ValueError(f"c2w, n_frames: expected (V >= 2, 4, 4) and n_frames >= 2, "
+                         f"got {tuple(c2w.shape)} and {n_frames}")
+    u = torch.arange(n_frames, dtype=c2w.dtype, device=c2w.device) / n_frames
+    s = (len(c2w) - 1) * (1 - torch.cos(2 * math.pi * u)) / 2  # (T,)
+    seg = s.floor().long().clamp(max=len(c2w) - 2)  # (T,) segment index
+    t = s - seg  # (T,) position inside the segment
+    quats = rotmat_to_quat(c2w[:, :3, :3])  # (V, 4)
+    path = torch.eye(4, dtype=c2w.dtype, device=c2w.device).repeat(n_frames, 1, 1)  # (T, 4, 4)
+    for i in range(n_frames):
+        q = slerp(quats[seg[i]], quats[seg[i] + 1], t[i : i + 1])  # (1, 4)
+        path[i, :3, :3] = render.quat_to_rotmat(q)[0]
+        path[i, :3, 3] = torch.lerp(c2w[seg[i], :3, 3], c2w[seg[i] + 1, :3, 3], t[i])
+    return path
+
+
+def align_trajectory(c2w_pred, c2w_gt):
+    """Express a predicted trajectory in the ground truth's world for plotting: the first cameras
+    are made to coincide and the camera offsets from it are scaled by the ratio of the summed
+    distances (the model's world has no absolute scale).  (V, 4, 4) each -> (V, 4, 4)."""
+    to_gt = c2w_gt[0] @ render.invert_rigid(c2w_pred[0])  # (4, 4)
+    aligned = to_gt @ c2w_pred  # (V, 4, 4)
+    offsets = aligned[:, :3, 3] - aligned[:1, :3, 3]  # (V, 3)
+    gt_offsets = c2w_gt[:, :3, 3] - c2w_gt[:1, :3, 3]
+    length = offsets.norm(dim=-1).sum()
+    scale = gt_offsets.norm(dim=-1).sum() / length if length > 0 else 1.0
+    aligned = aligned.clone()
+    aligned[:, :3, 3] = aligned[:1, :3, 3] + scale * offsets
+    return aligned
+
+
+# ----------------------------------------------------------------------------- exports
+
+
+def ply_property_names(n_rest):
+    """The vertex properties of a 3DGS .ply with n_rest higher-order SH numbers."""
+    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+            + [f"f_rest_{i}" for i in range(n_rest)]
+            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+
+
+def write_ply(path, means, quats, scales, opacities, sh, max_sh_degree=3):
+    """Write one scene's Gaussians as a standard 3DGS .ply (the layout of Kerbl et al.'s code).
+
+    means (N, 3); quats (N, 4) wxyz; scales (N, 3) > 0; opacities (N,) in [0, 1]; sh (N, M, 3).
+    Binary little-endian float32 properties x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2
+    rot_0..3: normals zero, f_rest channel-major (all red coefficients, then green, then blue),
+    opacity as a logit, scales as logs and quaternions unit, because viewers apply sigmoid, exp
+    and normalisation when loading. SH bands above max_sh_degree are dropped (the common viewers
+    read degree 3 at most).
+    """
+    N, M = sh.shape[0], sh.shape[1]
+    expected = {"means": (N, 3), "quats": (N, 4), "scales": (N, 3), "opacities": (N,),
+                "sh": (N, M, 3)}
+    for name, value in zip(expected, (means, quats, scales, opacities, sh)):
+        if tuple(value.shape) != expected[name]:
+            raise ValueError(f"{name}: expected shape {expected[name]}, got {tuple(value.shape)}")
+    if math.isqrt(M) ** 2 != M:
+        raise ValueError(f"sh: expected (d + 1)^2 coefficients per channel, got {M}")
+    sh = sh[:, : (min(math.isqrt(M) - 1, max_sh_degree) + 1) ** 2]  # (N, M', 3)
+    rest = sh[:, 1:].transpose(1, 2).reshape(N, -1)  # (N, 3 (M' - 1)), channel-major as in 3DGS
+    opacities = opacities.clamp(1e-6, 1 - 1e-6)
+    columns = [means, torch.zeros_like(means), sh[:, 0], rest,
+               torch.logit(opacities)[:, None], scales.log(), F.normalize(quats, dim=-1)]
+    table = torch.cat([c.detach().float().cpu() for c in columns], dim=1).numpy()  # (N, P)
+    names = ply_property_names(rest.shape[1])
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {N}\n"
+              + "".join(f"property float {n}\n" for n in names) + "end_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(table.astype("<f4").tobytes())
+
+
+def read_ply(path):
+    """Read a 3DGS .ply written by write_ply (or by the 3DGS code) back into activated values:
+    a dict of float32 tensors means (N, 3), quats (N, 4), scales (N, 3), opacities (N,),
+    sh (N, M, 3)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"read_ply: no such file: {path}")
+    with open(path, "rb") as f:
+        header = [f.readline().decode("ascii", "replace").strip()]
+        while header[-1] != "end_header":
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: expected a .ply header ending in end_header")
+            header.append(line.decode("ascii", "replace").strip())
+        body = f.read()
+    if header[:2] != ["ply", "format binary_little_endian 1.0"]:
+        raise ValueError(f"{path}: expected a binary little-endian .ply, got header {header[:2]}")
+    props = [line.split() for line in header if line.startswith("property")]
+    if any(p[1] != "float" for p in props):
+        raise ValueError(f"{path}: expected float properties only, got {[p[1] for p in props]}")
+    n = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+    names = [p[2] for p in props]
+    table = np.frombuffer(body, dtype="<f4", count=n * len(names)).reshape(n, len(names))
+    col = {name: torch.from_numpy(table[:, i].copy()) for i, name in enumerate(names)}
+    stack = lambda *keys: torch.stack([col[k] for k in keys], dim=-1)  # noqa: E731
+    n_rest = sum(name.startswith("f_rest_") for name in names)
+    rest = torch.zeros(n, 0)  # SH degree 0 has no f_rest
+    if n_rest:
+        rest = stack(*(f"f_rest_{i}" for i in range(n_rest)))  # (N, 3 (M - 1))
+    rest = rest.reshape(n, 3, n_rest // 3).transpose(1, 2)  # (N, M - 1, 3), channel-major on file
+    sh = torch.cat([stack("f_dc_0", "f_dc_1", "f_dc_2")[:, None], rest], dim=1)  # (N, M, 3)
+    return {"means": stack("x", "y", "z"), "quats": stack("rot_0", "rot_1", "rot_2", "rot_3"),
+            "scales": stack("scale_0", "scale_1", "scale_2").exp(),
+            "opacities": torch.sigmoid(col["opacity"]), "sh": sh}
+
+
+def write_transforms(path, c2w, K, image_size, file_paths=None):
+    """Write cameras as an instant-ngp transforms.json (the NeRF world convention).
+
+    c2w (V, 4, 4) OpenCV; K (V, 3, 3) pixels; image_size (H, W). instant-ngp and NeRF use OpenGL
+    camera axes (x right, y up, z backward), so the camera's y and z axes are flipped:
+    c2w_gl = c2w_cv diag(1, -1, -1, 1). Shared intrinsics come from view 0, every frame also
+    carries its own.
+    """
+    H, W = image_size
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+    c2w_gl = c2w.detach().double().cpu() @ flip  # (V, 4, 4)
+    K = K.detach().double().cpu()
+
+    def camera(k):
+        return {"fl_x": k[0, 0].item(), "fl_y": k[1, 1].item(), "cx": k[0, 2].item(),
+                "cy": k[1, 2].item(), "w": W, "h": H,
+                "camera_angle_x": 2 * math.atan(W / (2 * k[0, 0].item())),
+                "camera_angle_y": 2 * math.atan(H / (2 * k[1, 1].item()))}
+
+    names = file_paths or [f"{v:03d}.png" for v in range(len(c2w_gl))]
+    frames = [{"file_path": str(name), "transform_matrix": m.tolist(), **camera(k)}
+              for name, m, k in zip(names, c2w_gl, K)]
+    with open(path, "w") as f:
+        json.dump({**camera(K[0]), "frames": frames}, f, indent=2)
+
+
+# ----------------------------------------------------------------------------- pictures
+
+ERROR_GAIN = 4  # error strips show 4 |render - target|, so an error of 0.25 is full scale
+
+
+def _to_uint8(image):
+    return (np.clip(image, 0, 1) * 255).round().astype(np.uint8)
+
+
+def _upscale(image, min_size=192):
+    """Nearest-neighbour upscaling so that 32 or 64 pixel images are visible in a viewer."""
+    k = max(1, min_size // image.shape[0])
+    return image.repeat(k, axis=0).repeat(k, axis=1)
+
+
+def error_strip(pred, target):
+    """Rows of render | target | error, one row per view, as a uint8 image.
+
+    pred, target: (V, 3, H, W) in [0, 1]. Returns (V H', 3 W', 3) with nearest upscaling; the
+    error column is ERROR_GAIN x the channel-mean absolute error in the magma colour map.
+    """
+    _check_image_pair(pred, target)
+    p = pred.permute(0, 2, 3, 1).detach().cpu().float().numpy()  # (V, H, W, 3)
+    t = target.permute(0, 2, 3, 1).detach().cpu().float().numpy()
+    err = np.clip(ERROR_GAIN * np.abs(p - t).mean(-1), 0, 1)  # (V, H, W)
+    e = matplotlib.colormaps["magma"](err)[..., :3]  # (V, H, W, 3)
+    rows = [np.concatenate([p[v], t[v], e[v]], axis=1) for v in range(len(p))]
+    return _upscale(_to_uint8(np.concatenate(rows, axis=0)))
+
+
+def depth_figure(pred, gt=None, images=None, path=None):
+    """Depth maps with a shared colour bar: [image |] prediction [| ground truth] per row.
+
+    pred, gt: (V, H, W) z-depth; images (V, 3, H, W). With ground truth the prediction is shown
+    median-scaled to it (depth is up to scale, as in depth_metrics). Saved to `path` if given.
+    """
+    pred = pred.detach().cpu().double()
+    columns = []
+    if images is not None:
+        columns.append(("image", images.detach().cpu().permute(0, 2, 3, 1).float()))  # (V, H, W, 3)
+    if gt is None:
+        columns.append(("predicted", pred))
+        ref, label = pred.flatten(), "predicted z-depth (model units)"
+    else:
+        gt = gt.detach().cpu().double()
+        ok = torch.isfinite(gt) & (gt > 0)
+        scale = torch.stack([g[o].median() / p[o].median() for p, g, o in zip(pred, gt, ok)])
+        columns += [("predicted, median-scaled", pred * scale[:, None, None]), ("ground truth", gt)]
+        ref, label = gt[ok], "z-depth (ground-truth units)"
+    vmin, vmax = np.percentile(ref.numpy(), [2, 98])
+    fig = Figure(figsize=(2.6 * len(columns) + 0.8, 2.4 * len(pred)), layout="constrained")
+    axes = fig.subplots(len(pred), len(columns), squeeze=False)
+    for v, row in enumerate(axes):
+        for ax, (title, maps) in zip(row, columns):
+            shown = ax.imshow(maps[v].numpy(), cmap="viridis", vmin=vmin, vmax=vmax)
+            ax.set_title(f"{title}, view {v}", fontsize=8)
+            ax.set_axis_off()
+    fig.colorbar(shown, ax=axes, label=label)
+    if path is not None:
+        fig.savefig(path, dpi=100)
+    return fig
+
+
+def frustum_segments(c2w, K, image_size, size):
+    """Line segments of camera frustums: apex to the four image corners at depth `size`, and the
+    image rectangle.  c2w (V, 4, 4); K (V, 3, 3). Returns (V, 8, 2, 3) world points."""
+    H, W = image_size
+    corners = torch.tensor([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], dtype=c2w.dtype)  # (4, 3)
+    rays = corners @ torch.linalg.inv(K).transpose(-1, -2)  # (V, 4, 3) camera rays, z = 1
+    pts = rays * size @ c2w[:, :3, :3].transpose(-1, -2) + c2w[:, None, :3, 3]  # (V, 4, 3)
+    apex = c2w[:, None, :3, 3].expand_as(pts)  # (V, 4, 3)
+    sides = torch.stack([apex, pts], dim=2)  # (V, 4, 2, 3)
+    rims = torch.stack([pts, pts.roll(-1, dims=1)], dim=2)  # (V, 4, 2, 3)
+    return torch.cat([sides, rims], dim=1)
+
+
+def _equal_axes(ax, points):
+    """One scale on all three axes of a 3D plot of world points (P, 3) drawn as (x, z, -y)."""
+    mid = ((points.amax(0) + points.amin(0)) / 2).tolist()
+    half = (points.amax(0) - points.amin(0)).max().item() / 2
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[2] - half, mid[2] + half)
+    ax.set_zlim(-mid[1] - half, -mid[1] + half)
+    ax.set_box_aspect((1, 1, 1), zoom=0.85)  # zoom: room for the axis labels
+    ax.set_xlabel("x")
+    ax.set_ylabel("z (forward)")
+    ax.set_zlabel("-y (up)")
+
+
+def camera_figure(c2w_pred, K, image_size, c2w_gt=None, path=None):
+    """3D plot of predicted (blue) and ground-truth (black) camera frustums.
+
+    c2w_pred, c2w_gt: (V, 4, 4); K (V, 3, 3). With ground truth the prediction is aligned to it
+    first (align_trajectory: first cameras coincide, offsets scaled to the ground truth's length).
+    Plotted as (x, z, -y) so that the OpenCV "down" axis of the first camera points down.
+    """
+    c2w_pred, K = c2w_pred.detach().cpu().double(), K.detach().cpu().double()
+    trajectories = [("predicted", "tab:blue", 1.0, c2w_pred)]
+    title = "predicted cameras (model units)"
+    if c2w_gt is not None:
+        c2w_gt = c2w_gt.detach().cpu().double()
+        trajectories = [("ground truth", "black", 2.0, c2w_gt),  # wider: visible under a match
+                        ("predicted", "tab:blue", 1.0, align_trajectory(c2w_pred, c2w_gt))]
+        title = "cameras: first frames coincide, predicted scaled to the ground-truth path length"
+    centres = torch.cat([c[:, :3, 3] for *_, c in trajectories])  # (2 V, 3)
+    extent = (centres - centres[0]).norm(dim=-1).max().item()
+    size = 0.3 * extent if extent > 0 else 0.3
+    fig = Figure(figsize=(6, 6), layout="constrained")
+    ax = fig.add_subplot(projection="3d")
+    for label, color, width, c2w in trajectories:
+        for segments in frustum_segments(c2w, K, image_size, size):
+            for a, b in segments.numpy():
+                ax.plot([a[0], b[0]], [a[2], b[2]], [-a[1], -b[1]], color=color, lw=width)
+        x, y, z = c2w[:, :3, 3].numpy().T
+        ax.plot(x, z, -y, "o-", color=color, lw=width, ms=3, label=label)
+    _equal_axes(ax, torch.cat([centres, centres + size, centres - size]))
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    if path is not None:
+        fig.savefig(path, dpi=100)
+    return fig
+
+
+def render_path(out, c2w, K, image_size, item=0, chunk=8):
+    """Render batch item `item` of a model output from the cameras c2w (T, 4, 4) with the
+    intrinsics K (3, 3). Returns (T, H, W, 3) colours in [0, 1]."""
+    g = [x[item : item + 1] for x in (out.means, out.quats, out.scales, out.opacities, out.sh)]
+    frames = []
+    for c in c2w.split(chunk):
+        w2c = render.invert_rigid(c)[None]  # (1, T', 4, 4)
+        frames.append(render.rasterize(*g, w2c, K.expand(1, len(c), 3, 3), image_size).color[0])
+    return torch.cat(frames).clamp(0, 1)
+
+
+def save_flythrough(path, out, n_context, image_size, n_frames=36, fps=12):
+    """A looping GIF of novel views along interpolate_cameras(context cameras) of batch item 0,
+    rendered with view 0's predicted intrinsics."""
+    c2w = interpolate_cameras(out.c2w[0, :n_context], n_frames)  # (T, 4, 4)
+    frames = render_path(out, c2w, out.K[0, 0], image_size)  # (T, H, W, 3)
+    frames = np.stack([_upscale(_to_uint8(f)) for f in frames.cpu().float().numpy()])
+    iio.imwrite(path, frames, extension=".gif", duration=1000 / fps, loop=0)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+OVERLAP_BINS = (0.3, 0.55)  # small < 0.3 <= medium < 0.55 <= large, the RE10K split of NoPoSplat
+BASELINES = {"nvs": "nearest context image", "depth": "constant depth",
+             "pose": "identity rotation + mean training translation direction"}
+
+
+def entry_frames(entry):
+    """Frame indices of an index entry in model order [context..., target...]."""
+    return list(entry["context"]) + list(entry["target"])
+
+
+def bin_label(entry):
+    """The bin an index entry is reported in: its overlap where the index has one (a label or a
+    number cut at OVERLAP_BINS), else its frame gap (given, or last minus first context frame)."""
+    overlap = entry.get("overlap")
+    if isinstance(overlap, str):
+        return f"overlap {overlap}"
+    if overlap is not None:
+        return f"overlap {('small', 'medium', 'large')[sum(overlap >= e for e in OVERLAP_BINS)]}"
+    return f"gap {entry.get('gap', entry['context'][-1] - entry['context'][0])}"
+
+
+def _bin_key(label):
+    """Sort bins by number ("gap 5" before "gap 10") or by overlap size, small to large."""
+    kind, _, value = label.partition(" ")
+    sizes = ("small", "medium", "large")
+    try:
+        return kind, float(value), ""
+    except ValueError:
+        return kind, sizes.index(value) if value in sizes else len(sizes), value
+
+
+def _has_scene(source, name):
+    try:
+        source.find(name)
+        return True
+    except KeyError:
+        return False
+
+
+def index_entries(source, index, max_scenes=None):
+    """The (name, entry) pairs of `index` to evaluate: non-null entries whose scene is in
+    `source` (a data.py source: ProceduralDataset, ChunkDataset, SceneList), in index order."""
+    entries = [(n, e) for n, e in index.items() if e is not None and _has_scene(source, n)]
+    return entries[:max_scenes]
+
+
+def index_batches(source, entries, batch_size=8):
+    """Yield (entries, data.Batch), up to batch_size consecutive entries with the same numbers
+    of context and target views at once. Only the frames an entry names are loaded
+    (procedural scenes ray-cast only those)."""
+    views = lambda e: (len(e["context"]), len(e["target"]))  # noqa: E731
+    chunks = []
+    for name, entry in entries:
+        if not chunks or len(chunks[-1]) == batch_size or views(chunks[-1][0][1]) != views(entry):
+            chunks.append([])
+        chunks[-1].append((name, entry))
+    for chunk in chunks:
+        frames = [entry_frames(entry) for _, entry in chunk]
+        scenes = [source.scene(source.find(name), f) for (name, _), f in zip(chunk, frames)]
+        batch = data.make_batch(scenes, len(chunk[0][1]["context"]), frames)
+        yield [entry for _, entry in chunk], batch
+
+
+def pose_prior_from_dataset(source, index, n_scenes=100):
+    """The data's constant pose prior (DESIGN.md sec. 7): the mean ground-truth translation
+    direction of the last context camera in the first one's frame, over the first n_scenes
+    scenes of a training source sampled like the index (scene s takes the outer context frames
+    of entry s mod len(index); scenes too short for them are skipped). Returns (3,)."""
+    pairs = [[e["context"][0], e["context"][-1]] for e in index.values() if e is not None]
+    c2w = []
+    for s in range(min(n_scenes, len(source))):
+        pair = pairs[s % len(pairs)]
+        if source.num_frames(s) <= max(pair):
+            continue
+        if hasattr(source, "spec"):  # procedural: the camera path, without ray casting images
+            c2w.append(source.spec(s).c2w[pair])
+        else:
+            c2w.append(source.scene(s, pair).c2w)
+    if not c2w:
+        raise ValueError("source: no training scene is long enough for the index's context frames")
+    return mean_translation_direction(torch.stack(c2w))  # (S, 2, 4, 4) -> (3,)
+
+
+def nearest_context(context, target):
+    """For each target frame, the position in `context` of the nearest context frame index."""
+    return [min(range(len(context)), key=lambda c: abs(context[c] - t)) for t in target]
+
+
+def run_model(model, images, n_context, K=None):
+    """Model output and target renders.  images (B, V, 3, H, W); K (B, V, 3, 3) or None.
+
+    The ground-truth K is passed only to a model built with known intrinsics (NAS3R-I); the
+    uncalibrated model predicts its own. The targets are rendered from the context Gaussians
+    with the targets' *predicted* cameras. Returns (NAS3ROutput, RenderOutput or None when
+    there are no targets).
+    """
+    K = K if model.config.known_intrinsics else None
+    if images.shape[1] == n_context:
+        return model.reconstruct(images, K), None
+    out = model(images, n_context=n_context, intrinsics=K)
+    w2c = render.invert_rigid(out.c2w[:, n_context:])  # (B, Vt, 4, 4)
+    rendered = render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
+                                w2c, out.K[:, n_context:], tuple(images.shape[-2:]))
+    return out, rendered
+
+
+def batch_item(x, b):
+    """Batch item b of a NAS3ROutput, RenderOutput or data.Batch, keeping a batch axis of 1."""
+    if isinstance(x, tuple):  # RenderOutput (a NamedTuple)
+        return type(x)(*(t[b : b + 1] for t in x))
+    fields = {f.name: getattr(x, f.name) for f in dataclasses.fields(x)}
+    return dataclasses.replace(x, **{k: v[b : b + 1] for k, v in fields.items()
+                                     if torch.is_tensor(v) or isinstance(v, list)})
+
+
+def nvs_scores(pred, target, lpips):
+    """PSNR, SSIM and LPIPS per view of pred, target (V, 3, H, W), as lists of floats."""
+    scores = {"psnr": psnr(pred, target).tolist(), "ssim": ssim(pred, target).tolist()}
+    scores["lpips"] = lpips(pred, target).tolist() if lpips is not None else None
+    return scores
+
+
+def scene_scores(entry, batch, out, rendered, lpips, pose_prior):
+    """Model and baseline numbers of one scene; batch, out, rendered hold just that scene."""
+    nc, images = batch.n_context, batch.images[0]  # (V, 3, H, W)
+    model, baseline = {}, {}
+    if rendered is not None:
+        pred = rendered.color[0].permute(0, 3, 1, 2).clamp(0, 1)  # (Vt, 3, H, W)
+        nearest = images[nearest_context(entry["context"], entry["target"])]  # (Vt, 3, H, W)
+        model = nvs_scores(pred, images[nc:], lpips)
+        baseline = nvs_scores(nearest, images[nc:], lpips)
+    if batch.c2w is not None:
+        gt = batch.c2w[0, :nc]  # (Vc, 4, 4)
+        model.update({k: v.item() for k, v in pose_errors(out.c2w[0, :nc], gt).items()})
+        if pose_prior is not None:
+            prior = pose_errors(prior_c2w(pose_prior, gt), gt[[0, -1]])
+            baseline.update({k: v.item() for k, v in prior.items()})
+    if batch.depth is not None:
+        for side, depth in ((model, out.depth[0]), (baseline, torch.ones_like(out.depth[0]))):
+            abs_rel, tau = depth_metrics(depth, batch.depth[0, :nc])  # (Vc,) each
+            side.update(abs_rel=abs_rel.tolist(), tau=tau.tolist())
+    return {"name": batch.names[0], "bin": bin_label(entry), "frames": batch.frames[0],
+            "model": model, "baseline": baseline}
+
+
+def summarize_side(records):
+    """Means over target views (NVS) and context views (depth); AUC and medians over scenes."""
+    summary = {}
+    for key in ("psnr", "ssim", "lpips", "abs_rel", "tau"):
+        values = [v for r in records if r.get(key) is not None for v in r[key]]
+        summary[key] = float(np.mean(values)) if values else None
+    errors = {k: [r[k] for r in records if k in r] for k in ("rot", "trans", "pose")}
+    aucs = pose_auc(errors["pose"]) if errors["pose"] else [None] * 3
+    summary.update({f"auc@{t}": a for t, a in zip((5, 10, 20), aucs)})
+    for k in ("rot", "trans"):
+        summary[f"{k}_err_median"] = float(np.median(errors[k])) if errors[k] else None
+    return summary
+
+
+def summarize(records):
+    """{"n_scenes", "model", "baseline"} over per-scene records of scene_scores."""
+    return {"n_scenes": len(records), "model": summarize_side([r["model"] for r in records]),
+            "baseline": summarize_side([r["baseline"] for r in records])}
+
+
+@torch.no_grad()
+def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, pose_prior=None,
+             batch_size=8, out_dir=None, n_figures=0, gif_frames=36, progress=False):
+    """Run the protocol of DESIGN.md sec. 7 over an evaluation index.
+
+    dataset: a data.py source (index keys are its scene names); lpips: an LPIPS module or None
+    (reported as unavailable, never estimated); pose_prior: the prior's translation direction
+    (3,) from pose_prior_from_dataset, or None (no pose baseline). With out_dir, the first
+    n_figures scenes get pictures and the first also the exports (save_scene_outputs).
+    progress: print one line per batch with the scenes done and the time left.
+    Returns {"n_scenes", "model": {metric: value}, "baseline": {...}, "baseline_names",
+    "bins": {label: {"n_scenes", "model", "baseline"}} (when the index has several bins),
+    "notes", "scenes": per-scene records}. A metric the data cannot give is None.
+    The model's train/eval mode is restored afterwards.
+    """
+    device = device or next(model.parameters()).device
+    todo = index_entries(dataset, index, max_scenes)
+    if not todo:
+        raise ValueError("index: none of its (non-null) scenes is in the dataset")
+    was_training, records, start = model.training, [], time.time()
+    model.eval()
+    try:
+        for entries, batch in index_batches(dataset, todo, batch_size):
+            batch = batch.to(device)
+            out, rendered = run_model(model, batch.images, batch.n_context, batch.K)
+            for b, entry in enumerate(entries):
+                item = [batch_item(x, b) if x is not None else None for x in (batch, out, rendered)]
+                records.append(scene_scores(entry, *item, lpips, pose_prior))
+                if out_dir is not None and len(records) <= n_figures:
+                    save_scene_outputs(out_dir, *item, exports=len(records) == 1,
+                                       gif_frames=gif_frames)
+            if progress:
+                elapsed = time.time() - start
+                left = elapsed / len(records) * (len(todo) - len(records))
+                print(f"eval {len(records):6d}/{len(todo)} scenes | {elapsed:7.1f} s | "
+                      f"{left:7.1f} s left")
+    finally:
+        model.train(was_training)
+    metrics = {**summarize(records), "baseline_names": BASELINES}
+    bins = sorted({r["bin"] for r in records}, key=_bin_key)
+    if len(bins) > 1:
+        metrics["bins"] = {b: summarize([r for r in records if r["bin"] == b]) for b in bins}
+    metrics["notes"] = ["targets rendered with their predicted cameras, no test-time alignment",
+                        "pose: last context view relative to the first",
+                        "depth: each map median-scaled to the ground truth"]
+    if lpips is None:
+        metrics["notes"].append("LPIPS unavailable: no pretrained VGG16 / LPIPS weights")
+    metrics["scenes"] = records
+    return metrics
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def _file_name(name):
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name))
+
+
+def save_scene_outputs(out_dir, batch, out, rendered, exports=False, gif_frames=36):
+    """Pictures of one evaluated scene (batch, out, rendered hold just that scene) in
+    out_dir/<scene name>/: strip.png (render | target | error), depth.png, cameras.png; with
+    exports also gaussians.ply, transforms.json and flythrough.gif."""
+    folder = Path(out_dir) / _file_name(batch.names[0])
+    folder.mkdir(parents=True, exist_ok=True)
+    nc, images = batch.n_context, batch.images[0]  # (V, 3, H, W)
+    image_size = tuple(images.shape[-2:])
+    if rendered is not None:
+        pred = rendered.color[0].permute(0, 3, 1, 2).clamp(0, 1)  # (Vt, 3, H, W)
+        iio.imwrite(folder / "strip.png", error_strip(pred, images[nc:]))
+    gt_depth = batch.depth[0, :nc] if batch.depth is not None else None
+    depth_figure(out.depth[0], gt_depth, images[:nc], folder / "depth.png")
+    gt_c2w = batch.c2w[0] if batch.c2w is not None else None
+    camera_figure(out.c2w[0], out.K[0], image_size, gt_c2w, folder / "cameras.png")
+    if exports:
+        write_ply(folder / "gaussians.ply", out.means[0], out.quats[0], out.scales[0],
+                  out.opacities[0], out.sh[0])
+        write_transforms(folder / "transforms.json", out.c2w[0], out.K[0], image_size)
+        save_flythrough(folder / "flythrough.gif", out, nc, image_size, gif_frames)
+
+
+TABLE_ROWS = (  # metric key, label, number format, baseline group
+    ("psnr", "PSNR (dB)", "{:.2f}", "nvs"), ("ssim", "SSIM", "{:.3f}", "nvs"),
+    ("lpips", "LPIPS", "{:.3f}", "nvs"),
+    ("auc@5", "pose AUC@5", "{:.1f}", "pose"), ("auc@10", "pose AUC@10", "{:.1f}", "pose"),
+    ("auc@20", "pose AUC@20", "{:.1f}", "pose"),
+    ("rot_err_median", "median rot. error (deg)", "{:.2f}", "pose"),
+    ("trans_err_median", "median transl. error (deg)", "{:.2f}", "pose"),
+    ("abs_rel", "depth abs-rel", "{:.3f}", "depth"),
+    ("tau", "depth tau<1.25 (%)", "{:.1f}", "depth"),
+)
+
+
+def format_table(summary, title="all scenes"):
+    """A fixed-width table metric | model | baseline | which baseline, from a summarize() dict.
+    Rows the data cannot fill (no depth, no cameras) are left out; LPIPS shows n/a when its
+    weights are absent."""
+    cell = lambda fmt, v: fmt.format(v) if v is not None else "n/a"  # noqa: E731
+    lines = [f"{title} ({summary['n_scenes']} scenes)",
+             f"{'metric':<28}{'model':>9}{'baseline':>10}  baseline"]
+    for key, label, fmt, group in TABLE_ROWS:
+        m, b = summary["model"][key], summary["baseline"][key]
+        if m is None and key != "lpips":
+            continue
+        lines.append(f"{label:<28}{cell(fmt, m):>9}{cell(fmt, b):>10}  {BASELINES[group]}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def load_checkpoint(path, device):
+    """Rebuild the model of a train.py checkpoint: NAS3R(NAS3RConfig(**ckpt["model_config"])).
+    Returns (model in eval mode on `device`, the checkpoint dict)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--ckpt: no checkpoint file at {path}")
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    missing = [k for k in ("model", "model_config") if k not in ckpt]
+    if missing:
+        raise ValueError(f"--ckpt {path}: expected a train.py checkpoint, missing keys {missing}")
+    model = nas3r.NAS3R(nas3r.NAS3RConfig(**ckpt["model_config"])).to(device)
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
+
+
+@torch.no_grad()
+def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
+    """Your own photos (2 or more, resized and centre-cropped to image_size, default the model's):
+    every image is a context view. Writes gaussians.ply, transforms.json, cameras.png, depth.png
+    and flythrough.gif into out_dir. Returns the model output."""
+    image_size = tuple(image_size or model.config.image_size)
+    scene = data.load_image_folder(folder, image_size)
+    if len(scene) < 2:
+        raise ValueError(f"--images {folder}: expected at least 2 images, found {len(scene)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    images = scene.images.to(next(model.parameters()).device)  # (V, 3, H, W)
+    out, _ = run_model(model, images[None], len(scene))
+    write_ply(out_dir / "gaussians.ply", out.means[0], out.quats[0], out.scales[0],
+              out.opacities[0], out.sh[0])
+    names = [p.name for p in sorted(Path(folder).iterdir())
+             if p.suffix.lower() in data.IMAGE_SUFFIXES]  # the order load_image_folder uses
+    write_transforms(out_dir / "transforms.json", out.c2w[0], out.K[0], image_size, names)
+    camera_figure(out.c2w[0], out.K[0], image_size, path=out_dir / "cameras.png")
+    depth_figure(out.depth[0], images=images, path=out_dir / "depth.png")
+    save_flythrough(out_dir / "flythrough.gif", out, len(scene), image_size, gif_frames)
+    return out
+
+
+def procedural_sources(ckpt, image_size, n_scenes=None):
+    """(test, train) ProceduralDatasets of the checkpoint's scene kind (train.py's scene_kind)."""
+    kind = (ckpt.get("train_config") or {}).get("scene_kind", "mixed")
+    return (data.ProceduralDataset("test", kind=kind, image_size=image_size, n_scenes=n_scenes),
+            data.ProceduralDataset("train", kind=kind, image_size=image_size))
+
+
+def real_source(path, split, image_size):
+    """A data.py source over a real data set's split: pixelSplat chunks through their
+    index.json (random access), any other format loaded into a SceneList."""
+    if any((p / "index.json").is_file() for p in (path / split, path)):
+        return data.ChunkDataset(path, split, image_size)
+    return data.SceneList(data.load_scenes(path, split, image_size))
+
+
+def training_source(path, image_size):
+    """The training split next to a real evaluation split, or None where the format has none
+    (a single instant-ngp, LLFF or photo folder)."""
+    if (path / "train" / "index.json").is_file():
+        return data.ChunkDataset(path, "train", image_size)
+    if (path / "transforms_train.json").is_file():
+        return data.SceneList(data.load_scenes(path, "train", image_size))
+    return None
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description="Evaluate a NAS3R checkpoint (DESIGN.md sec. 7): NVS, "
+                                "pose and depth metrics beside their baselines, pictures and "
+                                "exports; or reconstruct your own photos with --images.")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by train.py (RUN/ckpt.pt)")
+    p.add_argument("--out", help="output folder (default: RUN/eval next to the checkpoint)")
+    p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    g = p.add_argument_group("data")
+    g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
+                   "instant-ngp, LLFF); default: the checkpoint's training data")
+    g.add_argument("--split", default="test", help="split of a data folder to evaluate")
+    g.add_argument("--index", help="evaluation index JSON {scene: {context: [..], target: [..]}}; "
+                   "default: built with --gaps and --n-targets (data.make_eval_index)")
+    g.add_argument("--gaps", type=int, nargs="+", default=[5, 10, 15],
+                   help="frame gaps of the default index")
+    g.add_argument("--n-targets", type=int, default=3,
+                   help="target views per scene of the default index")
+    g.add_argument("--n-scenes", type=int, help="procedural test scenes (default: data.py's 30)")
+    g.add_argument("--max-scenes", type=int, help="evaluate at most this many index entries")
+    g.add_argument("--prior-scenes", type=int, default=100,
+                   help="training scenes for the pose prior")
+    g.add_argument("--batch-size", type=int, default=8, help="scenes per forward pass")
+    g = p.add_argument_group("outputs")
+    g.add_argument("--images", help="a folder of your own photos (>= 2): reconstruct, no metrics")
+    g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="input size (default: the model's config.image_size)")
+    g.add_argument("--n-figures", type=int, default=4, help="scenes that get pictures")
+    g.add_argument("--gif-frames", type=int, default=36, help="frames of the fly-through GIF")
+    g.add_argument("--lpips-vgg",
+                   help="torchvision VGG16 weights, or a folder with both LPIPS files")
+    g.add_argument("--lpips-lin",
+                   help="LPIPS v0.1 lin layers (the lpips package's weights/v0.1/vgg.pth)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    model, ckpt = load_checkpoint(args.ckpt, device)
+    out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
+    image_size = tuple(args.image_size or model.config.image_size)
+    if args.images:
+        reconstruct_images(model, args.images, out_dir, image_size, args.gif_frames)
+        print(f"wrote gaussians.ply, transforms.json, cameras.png, depth.png, flythrough.gif "
+              f"to {out_dir}")
+        return
+    notes = []
+    data_arg = args.data or (ckpt.get("train_config") or {}).get("data", "procedural")
+    if data_arg == "procedural":
+        source, train = procedural_sources(ckpt, image_size, args.n_scenes)
+    else:
+        path = Path(data_arg)
+        if not path.exists():
+            raise FileNotFoundError(f"--data: no such folder: {path}")
+        source, train = real_source(path, args.split, image_size), training_source(path, image_size)
+        if train is None:
+            train = source
+            notes.append("pose prior from the evaluation scenes themselves (no training split)")
+    index = (data.load_index(args.index) if args.index
+             else data.make_eval_index(source, tuple(args.gaps), args.n_targets))
+    prior = pose_prior_from_dataset(train, index, args.prior_scenes)
+    lpips = LPIPS.load(args.lpips_vgg, args.lpips_lin)
+    if lpips is None:
+        print(find_lpips_weights(args.lpips_vgg, args.lpips_lin)[2])
+    metrics = evaluate(model, source, index, device, lpips and lpips.to(device), args.max_scenes,
+                       prior, args.batch_size, out_dir, args.n_figures, args.gif_frames,
+                       progress=True)
+    metrics["notes"] += notes
+    metrics["pose_prior_direction"] = prior.tolist()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    print(format_table(metrics))
+    for label, summary in metrics.get("bins", {}).items():
+        print("\n" + format_table(summary, label))
+    print("\n" + "\n".join(f"note: {n}" for n in metrics["notes"]))
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    n_pictures = min(args.n_figures, metrics["n_scenes"])
+    print(f"wrote {out_dir / 'metrics.json'} and pictures of {n_pictures} scenes to {out_dir}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""Tests of train.py: learning, the step guard, exact resume, DDP and the command line.
+
+    python -m pytest tests/test_train.py -q
+
+Runs use a micro model at 32 x 32 (MICRO below) so the whole file takes seconds on 2 cores.
+"""
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import data
+import nas3r
+import train
+
+ROOT = Path(__file__).resolve().parent.parent
+MICRO = ["--image_size", "32,32", "--enc_dim", "32", "--enc_heads", "2", "--enc_depth", "1",
+         "--dec_dim", "32", "--dec_heads", "2", "--dec_depth", "2", "--dpt_hooks", "0,1,1,1",
+         "--dpt_layer_dims", "8,16,32,32", "--dpt_features", "16", "--dpt_hidden", "8",
+         "--batch_size", "2", "--val_every", "0", "--threads", "1"]
+
+
+def micro_run(tmp_path, *extra):
+    return train.parse_args(MICRO + ["--out_dir", str(tmp_path)] + list(extra))
+
+
+def test_tiny_preset_lowers_the_loss():
+    """30 steps of the tiny preset on one batch lower its photometric loss."""
+    torch.manual_seed(0)
+    cfg, model_cfg = train.parse_args(["--lr", "1e-3", "--warmup_steps", "0"])
+    model = nas3r.NAS3R(model_cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+    train_set, _, _ = train.make_datasets(cfg, model_cfg.image_size)
+    batch = data.TrainStream(train_set, train.make_sampler(cfg), cfg.batch_size, 0).next(0)
+    losses = [train.train_step(model, optimizer, batch, None, cfg, s, model_cfg.image_size)["loss"]
+              for s in range(30)]
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_nan_gradient_skips_the_step(tmp_path):
+    """A NaN in one gradient: the step is reported skipped and no weight or optimiser state moves."""
+    cfg, model_cfg = micro_run(tmp_path)
+    torch.manual_seed(0)
+    model = nas3r.NAS3R(model_cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    train_set, _, _ = train.make_datasets(cfg, model_cfg.image_size)
+    batch = data.TrainStream(train_set, train.make_sampler(cfg), 2, 0).next(0)
+    victim = max(model.parameters(), key=lambda p: p.numel())  # certainly used and non-empty
+    handle = victim.register_hook(lambda g: g.index_fill(0, torch.tensor([0]), float("nan")))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    stats = train.train_step(model, optimizer, batch, None, cfg, 10, model_cfg.image_size)
+    assert stats["skipped"]
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert not optimizer.state  # Adam moments were never touched
+    handle.remove()
+    stats = train.train_step(model, optimizer, batch, None, cfg, 10, model_cfg.image_size)
+    assert not stats["skipped"] and any(not torch.equal(before[k], v)
+                                        for k, v in model.state_dict().items())
+
+
+def test_large_gradient_element_skips_and_clip_bounds_the_norm():
+    cfg = train.TrainConfig()
+    p = torch.nn.Parameter(torch.zeros(3))
+    p.grad = torch.tensor([0.0, 25.0, 0.0])  # one element above grad_skip = 20
+    assert train.guard_and_clip([p], cfg)[0] is False and p.grad is None
+    p.grad = torch.tensor([3.0, 4.0, 0.0])   # norm 5 -> clipped to 0.5
+    ok, norm = train.guard_and_clip([p], cfg)
+    assert ok and norm == pytest.approx(5.0)
+    assert p.grad.norm().item() == pytest.approx(cfg.grad_clip, rel=1e-5)
+
+
+def losses_of(history):
+    return [(h["step"], h["loss"]) for h in history if "loss" in h]
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    """Stop at step 3 (checkpoint), resume to 6: the same losses as one run of 6 steps."""
+    common = ["--max_steps", "6", "--log_every", "1", "--ckpt_every", "100", "--warmup_steps", "2"]
+    train.main(MICRO + common + ["--out_dir", str(tmp_path / "a")])
+    train.main(MICRO + common + ["--out_dir", str(tmp_path / "b"), "--stop_step", "3"])
+    train.main(MICRO + common + ["--out_dir", str(tmp_path / "b"), "--resume", "true"])
+    load = lambda run: torch.load(tmp_path / run / "ckpt.pt", weights_only=True)
+    a, b = load("a"), load("b")
+    assert len(losses_of(a["history"])) == 6
+    assert losses_of(a["history"]) == losses_of(b["history"])  # exact, not approximate
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    """A crash while writing leaves the previous checkpoint intact and no partial file in place."""
+    cfg, model_cfg = micro_run(tmp_path)
+    model = nas3r.NAS3R(model_cfg)
+    optimizer = torch.optim.AdamW(model.parameters())
+    train_set, _, _ = train.make_datasets(cfg, model_cfg.image_size)
+    stream = data.TrainStream(train_set, train.make_sampler(cfg), 2, 0)
+    path = tmp_path / "ckpt.pt"
+    train.save_checkpoint(path, model, optimizer, stream, 7, [], cfg, model_cfg)
+
+    def crash(obj, f, *args, **kwargs):
+        Path(f).write_bytes(b"partial")
+        raise OSError("disk full")
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        train.save_checkpoint(path, model, optimizer, stream, 8, [], cfg, model_cfg)
+    assert torch.load(path, weights_only=True)["step"] == 7
+
+
+def test_resume_refuses_a_missing_or_different_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="--resume"):
+        train.main(MICRO + ["--out_dir", str(tmp_path), "--resume", "true", "--max_steps", "1"])
+    train.main(MICRO + ["--out_dir", str(tmp_path), "--max_steps", "1"])
+    with pytest.raises(ValueError, match="another model configuration"):
+        train.main(MICRO + ["--out_dir", str(tmp_path), "--resume", "true", "--max_steps", "2",
+                            "--dec_depth", "3"])
+
+
+def test_ddp_two_processes_end_in_sync(tmp_path):
+    """torchrun with 2 gloo processes: both ranks end with identical weights."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", "29533", str(ROOT / "train.py"), *MICRO, "--max_steps", "2",
+           "--log_every", "1", "--out_dir", str(tmp_path)]
+    result = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "ranks in sync: True" in result.stdout, result.stdout[-3000:]
+    assert "x2" in result.stdout  # the log line names the world size
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--lr", "fast"], "invalid float"),
+    (["--learning_rate", "1e-3"], "unrecognized arguments"),
+    (["--resume", "maybe"], "expected true or false"),
+    (["--preset", "re10k_huge"], "invalid choice"),
+    (["--sh_degree", "7"], "sh_degree"),
+    (["--model", "gpt2"], "--model"),
+])
+def test_bad_flags_are_refused(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        train.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("preset", sorted(train.PRESETS))
+def test_every_preset_builds_its_config(preset):
+    cfg, model_cfg = train.parse_args(["--preset", preset])
+    assert isinstance(model_cfg, nas3r.NAS3RConfig) and cfg.model in nas3r.PRESETS
+    assert cfg.beta1 == 0.9 and cfg.beta2 == 0.95 and cfg.weight_decay == 0.05
+    assert cfg.lpips_weight == 0.05 and cfg.grad_clip == 0.5
+    assert train.make_sampler(cfg).n_context == cfg.n_context
+    if preset != "tiny":  # the paper's full-scale runs
+        assert model_cfg == dataclasses.replace(nas3r.PRESETS[cfg.model], **train.PRESETS[preset][1])
+        assert cfg.curriculum == "paper" and cfg.warmup_steps == 2000
+
+
+def test_schedule_warms_up_then_decays_to_the_floor():
+    cfg = train.TrainConfig(lr=1e-4, warmup_steps=2000, max_steps=10_000)
+    assert train.lr_at(0, cfg) == pytest.approx(1e-4 / 2000)
+    assert train.lr_at(2000, cfg) == pytest.approx(1e-4)
+    assert train.lr_at(10_000, cfg) == pytest.approx(1e-6)
+    mid = train.lr_at(6000, cfg)  # half-way through the cosine: (1 + 0.01) / 2 of the peak
+    assert mid == pytest.approx(1e-4 * (0.01 + 0.99 * 0.5))
+
+
+def test_no_curriculum_uses_the_final_gaps_from_the_start():
+    cfg = train.TrainConfig(curriculum="none")
+    sampler, base = train.make_sampler(cfg), data.CURRICULA["procedural"]
+    assert sampler.gap_bounds(0) == (base.gap_min_end, base.gap_max_end)
+    ramped = train.make_sampler(train.TrainConfig())
+    assert ramped.gap_bounds(0) == (base.gap_min_start, base.gap_max_start)
