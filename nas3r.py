@@ -34,6 +34,15 @@ in every attention over image tokens, so any image size divisible by the patch s
 Heads: DPT (Ranftl et al. 2021); 6D rotations (Zhou et al. 2019); Gaussians as in 3DGS (Kerbl et
 al. 2023) and pixel-aligned feed-forward splatting (pixelSplat, Charatan et al. 2024).
 
+Choices this file makes (each explained where it is made): one field of view per scene, measured
+across the image's larger side (focal = max(H, W) at init); Gaussian scales relative to the pixel
+footprint by default (gaussian_parameters); RoPE instead of DINOv2's position table in the encoder;
+a single context view in the CroCo decoder cross-attends to itself (cross_view_mask); the mask
+is applied in every cross-view attention, the camera head's included, so the invariance is exact.
+
+Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
+613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
+
 Conventions (shape letters, OpenCV cameras, c2w/w2c, K in pixels with pixel centres at +0.5, wxyz
 quaternions, z-depth) are written once, in render.py's docstring.
 """
@@ -61,7 +70,8 @@ IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R'
 
 @dataclass(frozen=True)
 class NAS3RConfig:
-    """Everything that defines a NAS3R model. The defaults are the "tiny" preset."""
+    """Everything that defines a NAS3R model. Defaults: the "tiny" preset, except the depth range
+    (the paper's [1, 100] here)."""
     # backbone
     arch: str = "vggt"               # "vggt" (frame/global decoder) or "croco" (2 cross stacks)
     image_size: tuple = (64, 64)     # (H, W) the preset is sized for; any multiple of the patch
@@ -144,7 +154,9 @@ PRESETS = {
     # trains on a 2-core CPU at 64 x 64: 64 tokens per view, 6 transformer blocks of 128 (as the
     # FINDINGS.md prototype), DPT heads of 16 features, 2.5 M parameters. SH degree 0: two or
     # three 64 px views cannot pin down view-dependent colour, it would only be one more escape.
-    "tiny": NAS3RConfig(),
+    # Depth in [0.5, 10] (the prototype's): the procedural scenes are a few units across, and
+    # starting at their scale spares the camera head growing its translations 10x from zero.
+    "tiny": NAS3RConfig(near=0.5, far=10.0),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,

@@ -3,8 +3,8 @@
 NAS3R learns only through this file: the photometric error of a rendered target view is the whole
 training signal, and every gradient that reaches the predicted cameras and the predicted
 Gaussians passes through here. It is plain PyTorch (no compiled extension), so the same code runs
-on a CPU, Apple MPS and CUDA, and it can be read top to bottom next to the papers: 3D Gaussian
-splatting (Kerbl et al. 2023, "3DGS" below) and EWA splatting (Zwicker et al. 2002, "EWA").
+on a CPU, Apple MPS and CUDA, and it reads top to bottom next to the papers: 3D Gaussian splatting
+(Kerbl et al. 2023, "3DGS" below) and EWA splatting (Zwicker et al. 2002, "EWA").
 
 Conventions (the one place they are written; every other module refers here)
 ------------------------------------------------------------------------------
@@ -21,61 +21,68 @@ C channels. A shape comment reads like ``# (B, V, 4, 4)``.
 - Quaternions: wxyz (scalar first, as in gsplat), not necessarily unit; normalised where used.
 - Depth: z-depth along the camera's optical axis, not ray length.
 
-The algorithm, one camera and one pixel at a time (the code does all of them at once)
------------------------------------------------------------------------------------------
-1. Project (``project``). A Gaussian has a mean mu, a rotation q, scales s, an opacity o and
-   SH colour coefficients k. Its covariance is Sigma = R(q) diag(s)^2 R(q)^T (3DGS eq. 6). With
-   w2c = [W | t] the camera-frame mean is p = W mu + t = (x, y, z); a Gaussian with
-   z <= ``near`` is culled, and z is replaced by 1 for it *before* any division, so neither the
-   forward nor the backward ever sees 1/0. Its centre lands on the pixel plane at
-   u = fx x / z + cx, v = fy y / z + cy. EWA approximates the perspective map by its Jacobian at
-   p (EWA eq. 29, 3DGS eq. 5),
+The algorithm, for one camera and one pixel (the code does all of them at once)
+----------------------------------------------------------------------------------
+1. Project (``project``). A Gaussian has a mean mu, a rotation q, scales s, an opacity o and SH
+   coefficients k; its covariance is Sigma = R(q) diag(s)^2 R(q)^T (3DGS eq. 6). With
+   w2c = [W | t], the camera-frame mean is p = W mu + t = (x, y, z). A Gaussian with
+   z <= near (0.01) is culled, and its z is replaced by 1 *before* anything divides by it, so
+   neither the forward nor the backward ever sees 1/0. Its centre lands at
+   mu' = (fx x / z + cx, fy y / z + cy). EWA replaces the perspective map by its Jacobian at p
+   (EWA eq. 29, 3DGS eq. 5):
 
-       J = [[fx / z, 0, -fx x' / z], [0, fy / z, -fy y' / z]],    Sigma' = J W Sigma W^T J^T + 0.3 I,
+       J = [[fx / z, 0, -fx x' / z], [0, fy / z, -fy y' / z]],   Sigma' = J W Sigma W^T J^T + 0.3 I,
 
-   where x' = x / z and y' = y / z are clamped to the view frustum widened by 30 % of the half
-   field of view on each side, i.e. to [-(cx + 0.3 W / 2) / fx, (W - cx + 0.3 W / 2) / fx] (and
-   likewise in y): 1.3 tan(fov / 2) about the centre when cx = W / 2. Far outside the view the
-   linearisation is meaningless and the clamp keeps the footprint bounded. The 0.3 px^2 on the
-   diagonal is the anti-aliasing low-pass filter of 3DGS (EWA's screen-space pre-filter, without
-   opacity compensation). The conic is Sigma'^-1.
-2. Colour (``sh_colors``). c = max(sum_lm k_lm Y_lm(d) + 0.5, 0), with d the unit direction
-   from the camera centre to mu and Y_lm the real spherical harmonics of degree <= 4 in the sign
-   convention of 3DGS (Condon-Shortley phase, m = -l..l).
-3. Bin into tiles (``plan_tiles``). The power of Gaussian i at pixel centre x is
-   q_i(x) = 1/2 (mu'_i - x)^T Sigma'^-1 (mu'_i - x) and its alpha is
-   alpha_i = min(0.99, o_i exp(-q_i))  (3DGS eq. 3 and Sec. 6). A pair with alpha < 1/255 is
-   skipped, so a Gaussian can only touch pixels with q <= ln(255 o): an ellipse whose bounding
-   box has half-widths sqrt(2 ln(255 o) Sigma'_xx) and sqrt(2 ln(255 o) Sigma'_yy). This
-   opacity-aware box (widened by 1 % against rounding) replaces 3DGS's 3-sigma radius: it never
-   drops a pair that the alpha rule keeps, so the image is exactly the one defined by the rules
-   below, with no extra cut-off. Every (tile, Gaussian) pair whose box touches the tile is
-   listed, sorted by image, tile and depth (3DGS Sec. 6), and each tile's depth-sorted list is
-   padded into a dense block.
+   where x' = x / z is clamped to [-(cx + 0.3 W / 2) / fx, (W - cx + 0.3 W / 2) / fx] (the
+   frustum widened by 30 % of tan(fov_x / 2) = W / 2 / fx on each side, i.e. 1.3 tan(fov / 2)
+   when cx = W / 2), and y' = y / z likewise: far outside the view the linearisation means
+   nothing and the clamp keeps the footprint bounded. The 0.3 px^2 is 3DGS's anti-aliasing
+   low-pass filter (without opacity compensation). The conic Sigma'^-1 = L L^T is kept as its
+   Cholesky factor L, which has a closed form for a 2x2 matrix.
+2. Colour (``sh_colors``). c = max(sum_lm k_lm Y_lm(d) + 0.5, 0), with d the unit vector from
+   the camera centre -W^T t to mu and Y_lm the real spherical harmonics of degree <= 4 in the
+   sign convention of 3DGS (Condon-Shortley phase, m = -l..l).
+3. Bin (``plan_tiles``). At pixel centre x the power of a Gaussian is
+   q = 1/2 (mu' - x)^T Sigma'^-1 (mu' - x) and its alpha is alpha = min(0.99, o exp(-q))
+   (3DGS eqs. 2-3). Pairs with alpha < 1/255 are skipped (3DGS Sec. 6), so a Gaussian reaches
+   only pixels with q <= ln(255 o): an ellipse whose bounding box has half-widths
+   sqrt(2 ln(255 o) Sigma'_xx) and sqrt(2 ln(255 o) Sigma'_yy). This opacity-aware box (1 %
+   wider, against rounding) replaces 3DGS's 3-sigma radius; it never drops a pair that the alpha
+   rule keeps, so the image is exactly the one the rules below define, with no extra cut-off.
+   Each (tile, Gaussian) pair whose box touches the tile is listed, sorted by image, tile and
+   depth (3DGS Sec. 6). Tiles are 4 x 4 pixels, and their lists, longest first, are padded into
+   dense blocks of T tiles x L slots x S = 16 pixels (``TilePlan``).
 4. Composite (``_Composite``), front to back along each pixel's list (3DGS eqs. 1-3):
 
-       T_i = prod_{j < i} (1 - alpha_j),    w_i = alpha_i T_i,
-       color = sum_i w_i c_i + T bg,   depth = sum_i w_i z_i,   alpha = 1 - T,
+       T_i = prod_{j < i} (1 - alpha_j),   w_i = alpha_i T_i,
+       color = sum_i w_i c_i + (1 - alpha) bg,   depth = sum_i w_i z_i,   alpha = sum_i w_i,
 
-   where T is the product over all composited Gaussians. Early stop: Gaussian i is composited
-   only if the transmittance *after* it, T_i (1 - alpha_i), is still >= 1e-4; the first one that
-   would take T below 1e-4 is left out and so is everything behind it (the rule of the 3DGS
-   CUDA kernel). Skipped pairs count as alpha = 0. Depth is the expected z, not divided by alpha
-   (``RenderOutput.normalized_depth`` does that).
-5. Backward (``_Composite.backward``), written by hand so that no per-pixel autograd graph is
-   stored. With h_i = dL/dw_i (the pixel's output gradient dotted with Gaussian i's features),
-   the derivative of the composite with respect to alpha_k is
+   and alpha = 1 - T, T the transmittance left behind the last composited Gaussian. Early
+   stop: Gaussian i is composited only while the transmittance *after* it, T_i (1 - alpha_i), is
+   still >= 1e-4; the first one that would take T below 1e-4 is left out, and so is everything
+   behind it (the rule of the 3DGS CUDA kernel). Skipped pairs count as alpha_i = 0. Depth is
+   the expected z, not divided by alpha (``RenderOutput.normalized_depth`` does that).
+   On a block, q = 1/2 |L^T (mu' - x)|^2 = 1/2 (u^2 + v^2) with u affine in the pixel and v
+   constant along a pixel row, so ln alpha = ln o - q for all its pixels is one small matrix
+   product; the sums over i are a batched matrix product too.
+5. Backward (``_Composite.backward``), by hand, so that no per-pixel autograd graph is stored.
+   With h_i = dL/dw_i (the pixel's output gradient dotted with Gaussian i's colour, depth and
+   1 for alpha), the 3DGS backward reads, as a suffix sum instead of a back-to-front loop,
 
-       dL/dalpha_k = T_k h_k - (sum_{i > k} w_i h_i + T dL/dT) / (1 - alpha_k),
+       dL/dalpha_k = T_k h_k - (sum_{i > k} w_i h_i) / (1 - alpha_k),
 
-   (the 3DGS backward, written as a suffix sum instead of a back-to-front loop; 1 - alpha >= 0.01
-   by the clamp). Then alpha = o exp(-q) gives dL/do and dL/dq, and q gives the derivatives for
-   the 2D mean and the conic. The pairs are recomputed in the backward tile group by tile group,
-   so memory stays bounded by ``RasterConfig.chunk_size``. Everything before the compositing
-   (projection, SH) is ordinary autograd, which carries the gradients on to the means,
+   (1 - alpha >= 0.01 by the clamp, which itself passes no gradient). Then
+   dL/d(ln alpha) = alpha dL/dalpha, and the chain rule through u and v reaches the 2D mean,
+   L and ln o of every pair. Everything before the compositing (projection, colour, the
+   Cholesky factor) is ordinary autograd, which carries the gradients on to the means,
    quaternions, scales, opacities, SH coefficients, the pose w2c and the intrinsics fx, fy, cx,
-   cy.
+   cy. The tile plan is discrete (piecewise constant) and needs none.
+
+Memory is bounded: blocks are composited ``RasterConfig.chunk_size`` elements at a time, and the
+forward keeps the alphas and transmittances for the backward only up to ``cache_size``; the rest
+is recomputed block by block. Speed: see bench.py.
 """
+import bisect
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -143,7 +150,7 @@ class RasterConfig:
     alpha_min: float = 1 / 255  # (pixel, Gaussian) pairs with a smaller alpha are skipped
     alpha_max: float = 0.99     # alpha is clamped to this, so 1 - alpha never vanishes
     t_min: float = 1e-4         # compositing stops before transmittance would fall below this
-    tile_size: int = 8          # tile side in pixels; 8 measured fastest on a CPU (bench.py)
+    tile_size: int = 4          # tile side in pixels; 4 measured fastest on a CPU (bench.py)
     chunk_size: int = 2 ** 18   # most (tile, list slot, pixel) elements composited at once:
                                 # bounds the working memory (1 MB per float32 buffer)
     cache_size: int = 2 ** 25   # most elements whose alpha and T the forward keeps for the
@@ -153,9 +160,13 @@ class RasterConfig:
         if not 0 < self.alpha_min <= self.alpha_max < 1:
             raise ValueError(f"RasterConfig: need 0 < alpha_min <= alpha_max < 1, got "
                              f"alpha_min={self.alpha_min}, alpha_max={self.alpha_max}")
-        if self.tile_size < 1 or self.chunk_size < 1:
-            raise ValueError(f"RasterConfig: tile_size and chunk_size must be >= 1, got "
-                             f"{self.tile_size} and {self.chunk_size}")
+        if self.low_pass <= 0:
+            raise ValueError(f"RasterConfig: low_pass must be > 0 (it keeps every 2D covariance "
+                             f"invertible), got {self.low_pass}")
+        if self.tile_size < 1 or self.chunk_size < 1 or self.cache_size < 0:
+            raise ValueError(f"RasterConfig: need tile_size >= 1, chunk_size >= 1 and "
+                             f"cache_size >= 0, got {self.tile_size}, {self.chunk_size} and "
+                             f"{self.cache_size}")
 
 
 class RenderOutput(NamedTuple):
@@ -170,16 +181,11 @@ class RenderOutput(NamedTuple):
 
 # ----------------------------------------------------------------------------- 1. projection
 
-def covariance_3d(quats, scales):
-    """Sigma = R diag(s)^2 R^T (3DGS eq. 6).  quats (..., 4) wxyz, scales (..., 3) -> (..., 3, 3)."""
-    M = quat_to_rotmat(quats) * scales[..., None, :]  # (..., 3, 3): R diag(s)
-    return M @ M.transpose(-1, -2)
-
-
 class Projection(NamedTuple):
     means2d: torch.Tensor  # (B, V, N, 2) pixel coordinates of the centres
-    conics: torch.Tensor   # (B, V, N, 3) [a, b, c] of Sigma'^-1 = [[a, b], [b, c]]
     cov2d: torch.Tensor    # (B, V, N, 3) [xx, xy, yy] of Sigma' (low-pass included)
+    chol: torch.Tensor     # (B, V, N, 3) [l00, l10, l11]: the conic Sigma'^-1 = L L^T with
+                           # L = [[l00, 0], [l10, l11]], so the power is q = |L^T d|^2 / 2
     depths: torch.Tensor   # (B, V, N) camera-frame z
     visible: torch.Tensor  # (B, V, N) bool: in front of the near plane with a finite footprint
 
@@ -188,8 +194,8 @@ def project(means, quats, scales, w2c, K, image_size, config=RasterConfig()):
     """EWA projection of every Gaussian into every camera (step 1 of the module docstring).
 
     means (B, N, 3), quats (B, N, 4), scales (B, N, 3), w2c (B, V, 4, 4), K (B, V, 3, 3).
-    Sigma' = J W Sigma W^T J^T = (J W M)(J W M)^T with M = R(q) diag(s) (covariance_3d), so its
-    entries are dot products of the two rows u, v of J W M and no 3x3 covariance is formed.
+    Sigma' = J W Sigma W^T J^T = (J W M)(J W M)^T with M = R(q) diag(s), so its entries are
+    dot products of the two rows u, v of J W M and no 3x3 covariance is formed.
     Culled Gaussians get finite placeholder values and ``visible`` False, and no inf or NaN can
     reach the backward from them: each guard replaces a value *before* it is used.
     """
@@ -219,9 +225,10 @@ def project(means, quats, scales, w2c, K, image_size, config=RasterConfig()):
         xx, xy, yy = (u * u).sum(-1), (u * v).sum(-1), (v * v).sum(-1)
     xx, yy = xx + config.low_pass, yy + config.low_pass  # the anti-aliasing low-pass filter
     det = xx * yy - xy * xy  # >= low_pass^2 > 0
-    conics = torch.stack([yy / det, -xy / det, xx / det], dim=-1)  # (B, V, N, 3)
+    # The conic Sigma'^-1 = [[yy, -xy], [-xy, xx]] / det factors as L L^T in closed form:
+    chol = torch.stack([(yy / det).sqrt(), -xy / (yy * det).sqrt(), yy.rsqrt()], dim=-1)
     cov2d = torch.stack([xx, xy, yy], dim=-1)  # (B, V, N, 3)
-    return Projection(means2d, conics, cov2d, z, in_front & finite)
+    return Projection(means2d, cov2d, chol, z, in_front & finite)
 
 
 # ----------------------------------------------------------------------------- 2. colour
@@ -287,10 +294,12 @@ def sh_colors(sh, means, w2c):
 # ----------------------------------------------------------------------------- 3. tiles
 
 class TilePlan(NamedTuple):
-    groups: list       # [(tiles (T,), gids (T, L))]: tile ids and their padded depth-sorted lists
-    n_images: int      # I = B * V
-    tiles_yx: tuple    # (tiles per column, tiles per row)
-    pad: int           # gid of the padding entry (I * N): a Gaussian of opacity 0
+    gids: torch.Tensor     # (P,) the Gaussian (index into I*N) in every list slot; I*N = padding
+    centres: torch.Tensor  # (2, P) pixel coordinates (x, y) of the centre of every slot's tile
+    blocks: list         # [(tiles (T,), start, T, L)]: T tiles whose lists, padded to length L,
+                         # fill the slots [start, start + T * L) row by row
+    n_images: int        # I = B * V
+    tiles_yx: tuple      # (tiles per column, tiles per row)
 
 
 @torch.no_grad()
@@ -298,8 +307,8 @@ def plan_tiles(means2d, cov2d, opacities, depths, visible, image_size, config=Ra
     """List, for every tile of every image, the Gaussians that may touch it, front to back.
 
     means2d (I, N, 2), cov2d (I, N, 3), opacities (I, N), depths (I, N), visible (I, N); all
-    detached (the plan is discrete). Returns a TilePlan whose groups hold tiles of similar load,
-    each tile's list padded to the group's longest (step 3 of the module docstring).
+    detached (the plan is discrete). Returns a TilePlan whose blocks hold tiles of similar load,
+    each tile's list padded to the block's longest (step 3 of the module docstring).
     """
     I, N = depths.shape
     s = config.tile_size
@@ -320,12 +329,18 @@ def plan_tiles(means2d, cov2d, opacities, depths, visible, image_size, config=Ra
     gid = order.index_select(0, pair)  # (P,)
     k = torch.arange(gid.numel(), device=gid.device) - (counts.cumsum(0) - counts)[pair]
     row = k // width.index_select(0, gid)  # (P,) k-th tile of the box, row-major
-    tile = first_tile.index_select(0, gid) + row * tiles_yx[1] + k - row * width.index_select(0, gid)
-    tile, perm = torch.sort(tile.int(), stable=True)  # int32 sorts twice as fast
+    column = k - row * width.index_select(0, gid)
+    tile = first_tile.index_select(0, gid) + row * tiles_yx[1] + column  # (P,) global tile id
+    n_tiles = I * tiles_yx[0] * tiles_yx[1]
+    key = tile.to(torch.int16 if n_tiles <= 2 ** 15 else torch.int32)  # small keys sort faster
+    tile, perm = torch.sort(key, stable=True)
     gid = gid.index_select(0, perm)
-    load = torch.bincount(tile, minlength=I * tiles_yx[0] * tiles_yx[1])  # (I * tiles,)
-    groups = _group_tiles(gid, load, I * N, s * s, config.chunk_size)
-    return TilePlan(groups, I, tiles_yx, I * N)
+    load = torch.bincount(tile, minlength=n_tiles)  # (I * tiles,) list lengths
+    gids, slot_tiles, blocks = _pack_blocks(gid, load, I * N, s * s, config.chunk_size)
+    ty, tx = torch.meshgrid(torch.arange(tiles_yx[0]), torch.arange(tiles_yx[1]), indexing="ij")
+    centres = torch.stack([tx.flatten(), ty.flatten()]).repeat(1, I) * s + s / 2  # (2, tiles)
+    centres = centres.to(means2d).index_select(1, slot_tiles)  # (2, P)
+    return TilePlan(gids, centres, blocks, I, tiles_yx)
 
 
 def _pixel_boxes(means2d, cov2d, opacities, visible, image_size, config):
@@ -348,83 +363,109 @@ def _pixel_boxes(means2d, cov2d, opacities, visible, image_size, config):
     return lo, hi, visible
 
 
-def _group_tiles(gid, load, pad, pixels, chunk_size):
-    """Pack tiles into dense (T, L) blocks of gids, padded with ``pad``.
+def _pack_blocks(gid, load, pad, pixels, chunk_size):
+    """Pack the tiles' depth-sorted lists into dense blocks of slots, padded with ``pad``.
 
-    Tiles are grouped by load rounded up to a power of two (at least 16), so padding wastes less
-    than half of a block; a block holds at most ``chunk_size`` elements (T * L * pixels), but
-    never less than one tile.
+    gid (P,) sorted by tile; load (I * tiles,) list lengths. Tiles are taken longest list first,
+    and a block of T tiles, padded to the length L of its first list, ends when it would exceed
+    ``chunk_size`` elements (T * L * pixels; at least one tile) or when the lists get shorter
+    than L / 2, so padding never wastes more than half a block and usually much less.
+    Returns the slots' gids and tiles, both (P',), and the blocks [(tiles, start, T, L)].
     """
     offsets = torch.cumsum(load, 0) - load
-    tiles = torch.nonzero(load).squeeze(1)
-    if tiles.numel() == 0:
-        return []
-    bucket = torch.ceil(torch.log2(load[tiles].double())).clamp_min(4).long()
-    groups = []
-    for b in range(int(bucket.max()), 3, -1):
-        in_bucket = tiles[bucket == b]
-        if in_bucket.numel() == 0:
-            continue
-        L = int(load[in_bucket].max())
+    order = torch.argsort(load, descending=True, stable=True)
+    lengths = load.index_select(0, order).tolist()
+    negated = [-x for x in lengths]  # ascending, for bisect
+    n = bisect.bisect_left(negated, 0)  # tiles with a non-empty list
+    gids, slot_tiles, blocks, i, start = [gid[:0]], [gid[:0]], [], 0, 0
+    while i < n:
+        L = lengths[i]
+        end = min(i + max(1, chunk_size // (L * pixels)), n,
+                  bisect.bisect_left(negated, -(L // 2), i))  # the first list <= L / 2
+        tiles = order[i:end]  # (T,)
         slot = torch.arange(L, device=gid.device)  # (L,)
-        for chunk in in_bucket.split(max(1, chunk_size // (L * pixels))):
-            index = (offsets[chunk, None] + slot).clamp_max(gid.numel() - 1)  # (T, L)
-            gids = gid.index_select(0, index.flatten()).view(index.shape)
-            groups.append((chunk, gids.masked_fill(slot >= load[chunk, None], pad)))
-    return groups
+        index = (offsets.index_select(0, tiles)[:, None] + slot).clamp_max(gid.numel() - 1)
+        block = gid.index_select(0, index.flatten()).view(index.shape)  # (T, L)
+        empty = slot >= load.index_select(0, tiles)[:, None]
+        gids.append(block.masked_fill(empty, pad).flatten())
+        slot_tiles.append(tiles.repeat_interleave(L))
+        blocks.append((tiles, start, end - i, L))
+        start, i = start + (end - i) * L, end
+    return torch.cat(gids), torch.cat(slot_tiles), blocks
 
 
 # ----------------------------------------------------------------------------- 4-5. compositing
 
 class _Blend(NamedTuple):
-    alpha: torch.Tensor  # (T, L, S) alpha after clamp, skip and stop (0 where not composited)
-    trans: torch.Tensor  # (T, L, S) T_i, transmittance in front of the pair
+    alpha: torch.Tensor  # (T, L, S) alpha after the clamp and the skip (0 for skipped pairs)
+    trans: torch.Tensor  # (T, L, S) T_i in front of the pair where it is drawn, 0 after the stop
 
 
-def _monomials(s, like):
-    """phi(p) = [x^2, x y, y^2, x, y, 1] at the S = s * s pixel centres of a tile, in coordinates
-    relative to the tile's centre (small numbers keep float32 rounding small). (S, 6) row-major."""
+def _footprints(g, centres, s):
+    """The power of every slot's Gaussian on its tile, q = 1/2 (u^2 + v^2), as coefficients.
+
+    g (6, P): the slots' [mean_x, mean_y, l00, l10, l11, ln o] (see Projection.chol); centres
+    (2, P): their tiles' centres. With d = mean - p, q = 1/2 |L^T d|^2 = 1/2 (u^2 + v^2) where
+    u = l00 dx + l10 dy is affine in the pixel and v = l11 dy depends on its row only. Every term
+    stays of the size of sqrt(q), which keeps float32 exact to ~1e-7 for any tile size (expanding
+    q into a quadratic polynomial of p would not). In coordinates relative to the tile's centre,
+    returns u_coef (3, P) with u(p) = u_coef . [1, x, y], rows (s, P) = ln o - v^2 / 2 at the
+    tile's rows, so that ln alpha = rows - u^2 / 2 before the clamp (3DGS eq. 4), and the local
+    means and row offsets that the backward needs.
+    """
+    mx, my = g[0] - centres[0], g[1] - centres[1]  # (P,) the means relative to the tiles
+    row_y = torch.arange(s, dtype=g.dtype, device=g.device) + (0.5 - s / 2)  # (s,)
+    dy = my - row_y[:, None]  # (s, P)
+    v = g[4] * dy
+    rows = torch.addcmul(g[5], v, v, value=-0.5)  # (s, P)
+    u_coef = torch.stack([g[2] * mx + g[3] * my, -g[2], -g[3]])  # (3, P)
+    return u_coef, rows, (mx, my, dy, v)
+
+
+def _footprint_grads(g, local, d_u_coef, d_rows):
+    """Chain dL/du_coef (3, P) and dL/drows (s, P) back to g = [mean_x, mean_y, l00, l10, l11,
+    ln o] (6, P), with u_coef and rows as in _footprints."""
+    mx, my, dy, v = local
+    gu, d_v = d_u_coef[0], -d_rows * v  # (P,), (s, P)
+    return torch.stack([
+        gu * g[2],                                     # mean_x
+        gu * g[3] + g[4] * d_v.sum(0),                 # mean_y
+        gu * mx - d_u_coef[1],                         # l00
+        gu * my - d_u_coef[2],                         # l10
+        (d_v * dy).sum(0),                             # l11
+        d_rows.sum(0),                                 # ln o
+    ])
+
+
+def _pixel_basis(s, like):
+    """[1, x, y] at the S = s * s pixel centres of a tile, relative to its centre, (S, 3), and
+    the (S, s) indicator of each pixel's row."""
     offs = torch.arange(s, dtype=like.dtype, device=like.device) + (0.5 - s / 2)
     y, x = torch.meshgrid(offs, offs, indexing="ij")
-    x, y = x.flatten(), y.flatten()  # (S,)
-    return torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], dim=-1)
+    basis = torch.stack([torch.ones_like(x), x, y], dim=-1).view(s * s, 3)
+    rows = torch.eye(s, dtype=like.dtype, device=like.device).repeat_interleave(s, dim=0)
+    return basis, rows
 
 
-def _exponent_coeffs(g, tiles, plan, s):
-    """Coefficients beta (T*L, 6) with o exp(-q(p)) = exp(-beta . phi(p)) on each pair's tile.
-
-    g (6, T*L): the pairs' [mean_x, mean_y, a, b, c, o]. q = 1/2 (a dx^2 + c dy^2) + b dx dy with
-    (dx, dy) = mean - p is quadratic in p, so with the mean m relative to the tile's centre,
-    beta = [a/2, b, c/2, -(a mx + b my), -(b mx + c my), 1/2 a mx^2 + b mx my + 1/2 c my^2 - ln o]
-    (3DGS eq. 4, with the opacity folded in). The padding column (o = 0) gets ln o = -69, so
-    it never passes the alpha_min test. Also returns the tile-local means (mx, my), (T*L,) each.
-    """
-    T = tiles.numel()
-    ty, tx = (tiles // plan.tiles_yx[1]) % plan.tiles_yx[0], tiles % plan.tiles_yx[1]  # (T,)
-    mx = (g[0].view(T, -1) - (tx * s + s / 2)[:, None]).flatten()  # (T*L,)
-    my = (g[1].view(T, -1) - (ty * s + s / 2)[:, None]).flatten()
-    a, b, c, o = g[2:]
-    lx, ly = a * mx + b * my, b * mx + c * my  # Sigma'^-1 m
-    log_o = torch.log(o.clamp_min(1e-30))
-    beta = torch.stack([0.5 * a, b, 0.5 * c, -lx, -ly, 0.5 * (mx * lx + my * ly) - log_o], dim=-1)
-    return beta, (mx, my)
-
-
-def _blend(beta, phi, shape, config):
-    """Alphas and transmittances of one block (step 4). beta (T*L, 6), phi (S, 6), shape (T, L).
+def _blend(u_coef, rows, basis, row_of, shape, config):
+    """Alphas and transmittances of one block (step 4). u_coef (3, T*L), rows (s, T*L),
+    basis (S, 3) and row_of (S, s) from _pixel_basis, shape (T, L).
 
     This is the hot loop: it runs on T * L * S elements, so it works in place and uses
-    F.threshold (a fast select) where a mask would cost a pass of its own. The exponent is
-    capped where alpha would be below alpha_min anyway, which changes nothing but keeps exp
-    off its slow path (results that underflow to denormals cost ~15x on a CPU).
+    F.threshold (a fast select) instead of masks. ln alpha is floored where alpha would be
+    below alpha_min anyway, which changes nothing but keeps exp off its slow path (results that
+    underflow to denormals cost ~15x on a CPU). The stop rule is applied to T, not to alpha:
+    T_i = T_{i+1} / (1 - alpha_i) where T_{i+1} >= t_min, else 0.
     """
-    exponent = (beta @ phi.T).view(*shape, -1)  # (T, L, S): q - ln o, one matmul per block
-    raw = exponent.clamp_max_(1 - math.log(config.alpha_min)).neg_().exp_()  # o exp(-q)
-    alpha = F.threshold(raw.clamp_max_(config.alpha_max), _below(config.alpha_min, raw.dtype), 0.0)
-    incl = torch.cumprod(1 - alpha, dim=1)  # (T, L, S) transmittance after each pair
-    alpha.mul_(incl >= config.t_min)  # stop before T would fall below t_min
-    trans = F.pad(incl[:, :-1], (0, 0, 1, 0), value=1.0)  # exclusive: T in front of each pair
-    return _Blend(alpha, trans)
+    u = u_coef.T @ basis.T  # (T*L, S): one matmul per block
+    log_alpha = u.square_().addmm_(rows.T, row_of.T, beta=-0.5).view(*shape, -1)  # (T, L, S)
+    alpha = log_alpha.clamp_min_(math.log(config.alpha_min) - 1).exp_()
+    alpha.clamp_max_(config.alpha_max)
+    F.threshold(alpha, _below(config.alpha_min, alpha.dtype), 0.0, inplace=True)  # skip faint
+    one_minus = 1 - alpha
+    after = torch.cumprod(one_minus, dim=1)  # (T, L, S): transmittance after each pair
+    F.threshold(after, _below(config.t_min, alpha.dtype), 0.0, inplace=True)  # the stop
+    return _Blend(alpha, after.div_(one_minus))
 
 
 def _below(x, dtype):
@@ -451,7 +492,8 @@ def _from_tiles(tiles, plan, s, image_size):
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing of the planned blocks with a hand-written backward (step 5).
 
-    params (6, I*N): rows [mean_x, mean_y, conic a, b, c, opacity] of every (image, Gaussian);
+    params (6, I*N): rows [mean_x, mean_y, l00, l10, l11, ln o] of every (image, Gaussian), L
+    the Cholesky factor of the conic (Projection.chol);
     feats (C, I*N): what is blended. Returns (I, H, W, C): sum_i w_i feats_i at every pixel; a
     feature that is 1 for every Gaussian blends to alpha = sum_i w_i = 1 - T. Rows rather than
     columns (structure of arrays) make every gathered quantity contiguous, and tiles are kept
@@ -462,77 +504,72 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, params, feats, plan, image_size, config):
-        s = config.tile_size
-        params, feats = F.pad(params, (0, 1)), F.pad(feats, (0, 1))  # padding column: o = 0
-        phi = _monomials(s, params)  # (S, 6)
+        s, C = config.tile_size, feats.shape[0]
+        pad = torch.tensor([0, 0, 1, 0, 1, -69.0], dtype=params.dtype, device=params.device)
+        params = torch.cat([params, pad[:, None]], 1)  # padding column: o = 1e-30, never drawn
+        feats = F.pad(feats, (0, 1))
+        g = params.index_select(1, plan.gids)  # (6, P)
+        u_coef, rows, _ = _footprints(g, plan.centres, s)  # (3, P), (s, P)
+        fe = feats.index_select(1, plan.gids)  # (C, P)
+        basis, row_of = _pixel_basis(s, params)  # (S, 3), (S, s)
         n_tiles = plan.n_images * plan.tiles_yx[0] * plan.tiles_yx[1]
-        out = params.new_zeros(n_tiles, feats.shape[0], s * s)  # (I*tiles, C, S)
+        out = params.new_zeros(n_tiles, C, s * s)  # (I*tiles, C, S)
         budget = config.cache_size if any(ctx.needs_input_grad[:2]) else 0
         ctx.cache = []
-        for tiles, gids in plan.groups:
-            beta, _ = _exponent_coeffs(params.index_select(1, gids.flatten()), tiles, plan, s)
-            blend = _blend(beta, phi, gids.shape, config)
-            fe = feats.index_select(1, gids.flatten()).view(-1, *gids.shape)  # (C, T, L)
-            out[tiles] = torch.bmm(fe.transpose(0, 1), blend.alpha * blend.trans)  # (T, C, S)
-            keep = blend.alpha.numel() <= budget  # w_i = alpha_i T_i, 3DGS eq. 3
-            budget -= blend.alpha.numel() if keep else 0
+        for tiles, start, T, L in plan.blocks:
+            slots = slice(start, start + T * L)
+            blend = _blend(u_coef[:, slots], rows[:, slots], basis, row_of, (T, L), config)
+            weights = blend.alpha * blend.trans  # (T, L, S): w_i = alpha_i T_i, 3DGS eq. 3
+            out[tiles] = torch.bmm(fe[:, slots].view(C, T, L).transpose(0, 1), weights)
+            keep = weights.numel() <= budget
+            budget -= weights.numel() if keep else 0
             ctx.cache.append(blend if keep else None)
-        ctx.save_for_backward(params, feats)
+        ctx.save_for_backward(params, feats, g, fe)
         ctx.plan, ctx.config = plan, config
         return _from_tiles(out, plan, s, image_size)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        params, feats = ctx.saved_tensors
-        plan, config, s = ctx.plan, ctx.config, ctx.config.tile_size
+        params, feats, g, fe = ctx.saved_tensors  # g (6, P), fe (C, P): the slots' values
+        plan, config, s, C = ctx.plan, ctx.config, ctx.config.tile_size, feats.shape[0]
         grad_out = _to_tiles(grad_out, plan, s)  # (I*tiles, C, S)
-        phi = _monomials(s, params)  # (S, 6)
-        d_params, d_feats = torch.zeros_like(params), torch.zeros_like(feats)
-        for (tiles, gids), blend in zip(plan.groups, ctx.cache):
-            index = gids.flatten()  # (T*L,)
-            g = params.index_select(1, index)  # (6, T*L)
-            beta, local_means = _exponent_coeffs(g, tiles, plan, s)
-            blend = blend or _blend(beta, phi, gids.shape, config)
+        u_coef, rows, local = _footprints(g, plan.centres, s)  # (3, P), (s, P)
+        basis, row_of = _pixel_basis(s, params)  # (S, 3), (S, s)
+        d_u_coef, d_rows, d_fe = map(torch.empty_like, (u_coef, rows, fe))
+        for (tiles, start, T, L), blend in zip(plan.blocks, ctx.cache):
+            slots = slice(start, start + T * L)
+            u_c = u_coef[:, slots]
+            if blend is None:  # not kept by the forward: recompute
+                blend = _blend(u_c, rows[:, slots], basis, row_of, (T, L), config)
             g_out = grad_out[tiles]  # (T, C, S)
             weights = blend.alpha * blend.trans  # (T, L, S)
-            d_fe = torch.bmm(g_out, weights.transpose(1, 2))  # (T, C, L): sum_p w_i dL/dout
-            d_feats.index_add_(1, index, d_fe.transpose(0, 1).reshape(feats.shape[0], -1))
-            fe = feats.index_select(1, index).view(-1, *gids.shape)  # (C, T, L)
-            h = torch.bmm(fe.permute(1, 2, 0), g_out)  # (T, L, S): dL/dw_i
-            d_beta = _exponent_grads(blend, weights, h, phi, config)  # (6, T*L)
-            d_params.index_add_(1, index, _coeff_grads(d_beta, local_means, g))
+            d_w = torch.bmm(g_out, weights.transpose(1, 2))  # (T, C, L): sum_p w_i dL/dout
+            d_fe[:, slots] = d_w.transpose(0, 1).reshape(C, -1)
+            h = torch.bmm(fe[:, slots].view(C, T, L).permute(1, 2, 0), g_out)  # (T, L, S) dL/dw
+            d_log_alpha = _log_alpha_grads(blend, weights, h, config)  # (T, L, S)
+            u = (u_c.T @ basis.T).view(T, L, s * s)  # recomputed
+            d_u_coef[:, slots] = basis.T @ u.mul_(d_log_alpha).neg_().view(T * L, -1).T
+            d_rows[:, slots] = row_of.T @ d_log_alpha.view(T * L, -1).T  # rows add to ln alpha
+        d_g = _footprint_grads(g, local, d_u_coef, d_rows)  # (6, P)
+        d_params = torch.zeros_like(params).index_add_(1, plan.gids, d_g)
+        d_feats = torch.zeros_like(feats).index_add_(1, plan.gids, d_fe)
         return d_params[:, :-1], d_feats[:, :-1], None, None, None
 
 
-def _exponent_grads(blend, weights, h, phi, config):
-    """dL/dbeta (6, T*L) of one block from w_i and h_i = dL/dw_i, (T, L, S) each.
+def _log_alpha_grads(blend, weights, h, config):
+    """dL/d(ln alpha) (T, L, S) of one block from w_i and h_i = dL/dw_i, (T, L, S) each.
 
-    dL/dalpha_k = T_k h_k - sum_{i > k} w_i h_i / (1 - alpha_k) (module docstring, step 5);
-    alpha = exp(-beta . phi) where unclamped, so dL/dbeta = -sum_p dL/dalpha alpha phi(p).
+    dL/dalpha_k = T_k h_k - sum_{i > k} w_i h_i / (1 - alpha_k) (module docstring, step 5). It
+    vanishes by itself after the stop (T_k = 0 there, and so are all w_i behind). The clamp
+    passes no gradient, and elsewhere dalpha / d(ln alpha) = alpha.
     """
     wh = weights.mul_(h)  # the weights are not needed any more: reuse their buffer
-    behind = wh.cumsum(1).neg_().add_(wh.sum(1, keepdim=True))  # sum_{i > k} w_i h_i
-    d_alpha = (blend.trans * h).sub_(behind.div_(1 - blend.alpha))
-    d_alpha.mul_(blend.alpha).mul_(blend.alpha < config.alpha_max)  # 0 if clamped or not drawn
-    return -(phi.T @ d_alpha.view(-1, phi.shape[0]).T)  # (6, T*L)
-
-
-def _coeff_grads(d_beta, local_means, g):
-    """Chain dL/dbeta (6, T*L) to dL/d[mean_x, mean_y, a, b, c, o] (6, T*L), beta as in
-    _exponent_coeffs (the shift to tile-local coordinates has a unit Jacobian)."""
-    mx, my = local_means
-    a, b, c, o = g[2:]
-    g_xx, g_xy, g_yy, g_x, g_y, g_1 = d_beta
-    lx, ly = a * mx + b * my, b * mx + c * my
-    return torch.stack([
-        lx * g_1 - a * g_x - b * g_y,                      # mean_x
-        ly * g_1 - b * g_x - c * g_y,                      # mean_y
-        0.5 * (g_xx - 2 * mx * g_x + mx * mx * g_1),       # a
-        g_xy - my * g_x - mx * g_y + mx * my * g_1,        # b
-        0.5 * (g_yy - 2 * my * g_y + my * my * g_1),       # c
-        -g_1 / o.clamp_min(1e-30),                         # o, via -ln o; padding has g_1 = 0
-    ])
+    cum = wh.cumsum(1)
+    behind = cum[:, -1:] - cum  # sum_{i > k} w_i h_i, exactly 0 after the stop
+    d_alpha = torch.addcdiv(blend.trans * h, behind, 1 - blend.alpha, value=-1)
+    minus_free = F.threshold(-blend.alpha, -config.alpha_max, 0.0)  # -alpha if unclamped, else 0
+    return d_alpha.mul_(minus_free).neg_()
 
 
 # ----------------------------------------------------------------------------- public entry
@@ -555,7 +592,8 @@ def rasterize(means, quats, scales, opacities, sh, w2c, K, image_size, backgroun
     plan = plan_tiles(proj.means2d.detach().flatten(0, 1), proj.cov2d.detach().flatten(0, 1),
                       opac.detach().flatten(0, 1), proj.depths.detach().flatten(0, 1),
                       proj.visible.flatten(0, 1), (H, W), config)
-    params = torch.cat([proj.means2d.movedim(-1, 0), proj.conics.movedim(-1, 0), opac[None]])
+    log_opac = torch.log(opac.clamp_min(1e-30))[None]  # (1, B, V, N); o = 0 is culled anyway
+    params = torch.cat([proj.means2d.movedim(-1, 0), proj.chol.movedim(-1, 0), log_opac])
     ones = torch.ones_like(proj.depths)  # blends to alpha = sum_i w_i
     feats = torch.cat([colors.movedim(-1, 0), proj.depths[None], ones[None]])  # (5, B, V, N)
     blended = _Composite.apply(params.reshape(6, -1), feats.reshape(5, -1), plan, (H, W), config)

@@ -283,11 +283,16 @@ def guard_and_clip(params, cfg):
     return True, norm.item()
 
 
+def known_intrinsics(model, batch):
+    """The data's K (B, V, 3, 3) for a NAS3R-I model (known_intrinsics), else None."""
+    return batch.K if unwrap(model).config.known_intrinsics else None
+
+
 def train_step(model, optimizer, batch, lpips, cfg, step, image_size):
     """One optimiser step on one batch. Returns a dict of float statistics."""
     for group in optimizer.param_groups:
         group["lr"] = lr_at(step, cfg)
-    out = model(batch.images, batch.n_context)
+    out = model(batch.images, batch.n_context, intrinsics=known_intrinsics(model, batch))
     rendered = render_targets(out, batch.n_context, image_size)
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
     optimizer.zero_grad(set_to_none=True)
@@ -368,7 +373,7 @@ def save_strip(path, model, batch, image_size):
     """render | target | depth of the first target of up to 4 scenes, one row each (PNG)."""
     import imageio.v3 as iio
     model.eval()
-    out = model(batch.images, batch.n_context)
+    out = model(batch.images, batch.n_context, intrinsics=known_intrinsics(model, batch))
     rendered = render_targets(out, batch.n_context, image_size)
     model.train()
     rows = []
@@ -438,8 +443,11 @@ def main(argv=None):
         step, history = load_checkpoint(ckpt_path, model, optimizer, stream, model_cfg)
         log(f"resumed from {ckpt_path} at step {step}")
     if world_size > 1:
+        # vggt's unused point-map head (point_head) and a lone CroCo view leave weights unused
+        unused = model_cfg.point_head or model_cfg.arch == "croco"
         model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
+            model, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=unused)
     pose_prior = None
     if rank == 0 and cfg.val_every and index is not None and cfg.data == "procedural":
         pose_prior = evaluation.pose_prior_from_dataset(train, index)

@@ -1,6 +1,6 @@
 """Tests of nas3r.py: the NAS3R model, its configuration switches and its size.
 
-Run: python -m pytest tests/test_model.py -q      (CPU, about 20 s on 2 cores)
+Run: python -m pytest tests/test_model.py -q      (CPU only, about 15-20 s on 2 cores)
 
 Most tests use two micro configurations (one per architecture) at H != W; every check is against
 an independent reference or a property: target images cannot reach context outputs, lifting
@@ -13,7 +13,6 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 

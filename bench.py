@@ -1,0 +1,214 @@
+"""bench.py: how fast is this project on the machine at hand?
+
+    python bench.py                    # every section
+    python bench.py --only render      # one section (see SECTIONS)
+    python bench.py --quick            # smaller cases, fewer repeats (about a minute on 2 cores)
+    python bench.py --device cuda      # any torch device: cpu, cuda, mps
+
+Sections
+  render           forward and backward of render.rasterize for N in {5k, 20k, 100k} Gaussians
+                   at 64^2, 128^2 and 224^2, one camera, SH degree 3: random Gaussians filling the
+                   view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
+                   CPU peer benchmark, so the numbers compare).
+  training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
+                   N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
+                   overlapping, lifted from two context views' depth maps), 64^2, SH degree 1.
+
+Times are medians over repeats of wall-clock time (the backward is timed on a loss of the
+colour, depth and alpha). Peak memory is measured per case in a fresh subprocess: on a CPU the
+growth of the process's peak resident set (ru_maxrss) over its value just before the first
+render, on CUDA torch.cuda.max_memory_allocated. On a shared machine, times vary: the header
+prints the load average next to the core count.
+"""
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import torch
+
+import render
+
+
+# ----------------------------------------------------------------------------- scenes
+
+def random_scene(n, size, sh_degree, seed=0):
+    """n random Gaussians in front of one camera at the origin, focal 0.9 * size (about 58 deg)."""
+    g = torch.Generator().manual_seed(seed)
+    focal = 0.9 * size
+    z = 2 + 4 * torch.rand(n, generator=g)
+    xy = (torch.rand(n, 2, generator=g) - 0.5) * 1.1 * (size / focal) * z[:, None]
+    sh = 0.1 * torch.randn(n, (sh_degree + 1) ** 2, 3, generator=g)
+    sh[:, 0] = (torch.rand(n, 3, generator=g) - 0.5) / render.SH_C0  # base colours in [0, 1]
+    c2w = torch.eye(4)
+    c2w[:3, 3] = torch.tensor([0.05, -0.02, 0.1])
+    K = render.intrinsics(*torch.tensor([focal, focal, size / 2, size / 2]))
+    return dict(means=torch.cat([xy, z[:, None]], -1)[None],  # (1, N, 3)
+                quats=torch.randn(1, n, 4, generator=g),
+                scales=torch.exp(torch.randn(1, n, 3, generator=g) * 0.3 - 3.6),  # about 0.027
+                opacities=torch.sigmoid(torch.randn(1, n, generator=g)),
+                sh=sh[None], w2c=render.invert_rigid(c2w)[None, None], K=K[None, None],
+                image_size=(size, size))
+
+
+def training_scene(batch=4, size=64, sh_degree=1, seed=0):
+    """What the model hands the renderer in training: two context views' pixels lifted to 3D.
+
+    Each context pixel becomes a Gaussian on its ray at a smooth random depth in [2, 6], with a
+    footprint of about a pixel (scale = depth / focal), rendered into a target camera that moved
+    a little between them.
+    """
+    g = torch.Generator().manual_seed(seed)
+    focal = 0.9 * size
+    K = render.intrinsics(*torch.tensor([focal, focal, size / 2, size / 2]))
+    v, u = torch.meshgrid(torch.arange(size) + 0.5, torch.arange(size) + 0.5, indexing="ij")
+    rays = torch.stack([(u - size / 2) / focal, (v - size / 2) / focal, torch.ones_like(u)], -1)
+    means, c2ws = [], []
+    for _ in range(batch):
+        poses = [_camera(torch.zeros(3), 0.0), _camera(0.3 * torch.randn(3, generator=g), 0.1)]
+        for c2w in poses:  # context views
+            coarse = torch.rand(1, 1, 4, 4, generator=g)
+            depth = 2 + 4 * torch.nn.functional.interpolate(coarse, size=(size, size),
+                                                            mode="bilinear")[0, 0]  # (H, W)
+            points = (rays * depth[..., None]).reshape(-1, 3)  # (H*W, 3) camera frame
+            means.append(points @ c2w[:3, :3].T + c2w[:3, 3])
+        c2ws.append(_camera(0.15 * torch.randn(3, generator=g), 0.05))  # target view
+    n = 2 * size * size
+    means = torch.stack(means).view(batch, n, 3)
+    depth = means[..., 2:].clamp_min(0.5)
+    return dict(means=means, quats=torch.randn(batch, n, 4, generator=g),
+                scales=depth / focal * torch.exp(0.3 * torch.randn(batch, n, 3, generator=g)),
+                opacities=torch.sigmoid(1 + torch.randn(batch, n, generator=g)),
+                sh=0.3 * torch.randn(batch, n, (sh_degree + 1) ** 2, 3, generator=g),
+                w2c=render.invert_rigid(torch.stack(c2ws))[:, None],  # (B, 1, 4, 4)
+                K=K.expand(batch, 1, 3, 3), image_size=(size, size))
+
+
+def _camera(position, yaw):
+    """c2w of a camera at ``position`` turned by ``yaw`` radians about the y axis."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    c2w[:3, 3] = position
+    return c2w
+
+
+# ----------------------------------------------------------------------------- one case
+
+def time_case(scene, device, reps):
+    """Median forward and backward time (s) and peak memory growth (MB) of rasterize."""
+    scene = {k: v.to(device) if torch.is_tensor(v) else v for k, v in scene.items()}
+    names = ["means", "quats", "scales", "opacities", "sh", "w2c", "K"]
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    forward, backward = [], []
+    for _ in range(reps + 1):  # the first run warms up
+        inputs = [scene[k].clone().requires_grad_(True) for k in names]
+        sync()
+        t0 = time.perf_counter()
+        out = render.rasterize(*inputs, scene["image_size"])
+        sync()
+        t1 = time.perf_counter()
+        loss = out.color.square().mean() + 0.1 * out.depth.mean() + out.alpha.mean()
+        loss.backward()
+        sync()
+        forward.append(t1 - t0)
+        backward.append(time.perf_counter() - t1)
+    if device.type == "cuda":
+        peak = torch.cuda.max_memory_allocated() / 2 ** 20
+    else:  # ru_maxrss is in kB on Linux, bytes on macOS
+        unit = 1 if sys.platform == "darwin" else 1024
+        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) * unit / 2 ** 20
+    return statistics.median(forward[1:]), statistics.median(backward[1:]), peak
+
+
+def run_case(case, args):
+    """Run one case in a fresh Python process, so that its peak memory is its own."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--case", json.dumps(case),
+           "--device", args.device, "--reps", str(args.reps), "--threads", str(args.threads)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RuntimeError(f"bench case {case} failed:\n{result.stderr}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _case_main(args):
+    torch.set_num_threads(args.threads)
+    case = json.loads(args.case)
+    if case["kind"] == "random":
+        scene = random_scene(case["n"], case["size"], case["sh_degree"])
+    else:
+        scene = training_scene(case["batch"], case["size"], case["sh_degree"])
+    fwd, bwd, peak = time_case(scene, torch.device(args.device), args.reps)
+    print(json.dumps({"fwd": fwd, "bwd": bwd, "peak": peak}))
+
+
+# ----------------------------------------------------------------------------- sections
+
+def _row(label, r):
+    total = r["fwd"] + r["bwd"]
+    print(f"{label:34s} {r['fwd'] * 1e3:9.1f} {r['bwd'] * 1e3:9.1f} {total * 1e3:9.1f} "
+          f"{r['peak']:9.0f}", flush=True)
+
+
+def _header(title):
+    print(f"\n{title}\n{'case':34s} {'fwd ms':>9s} {'bwd ms':>9s} {'total ms':>9s} "
+          f"{'peak MB':>9s}")
+
+
+def bench_render(args):
+    """Forward / backward time and peak memory of rasterize over N and image size."""
+    _header("render: one camera, SH degree 3, random Gaussians")
+    counts = (5_000, 20_000) if args.quick else (5_000, 20_000, 100_000)
+    sizes = (64, 128) if args.quick else (64, 128, 224)
+    for n in counts:
+        for size in sizes:
+            r = run_case({"kind": "random", "n": n, "size": size, "sh_degree": 3}, args)
+            _row(f"N = {n:>7,}  {size:>3d} x {size:<3d}", r)
+
+
+def bench_training_render(args):
+    """The renderer in the training regime of train.py."""
+    _header("training_render: B = 4, 1 target view, N = 8,192 per scene, 64 x 64")
+    for degree in (0, 1):
+        r = run_case({"kind": "training", "batch": 4, "size": 64, "sh_degree": degree}, args)
+        _row(f"training regime, SH degree {degree}", r)
+
+
+SECTIONS = {
+    "render": bench_render,
+    "training_render": bench_training_render,
+}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", choices=sorted(SECTIONS), action="append",
+                        help="run only this section (repeatable); default: all")
+    parser.add_argument("--quick", action="store_true", help="smaller cases, 3 repeats")
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, mps)")
+    parser.add_argument("--reps", type=int, default=None, help="timed repeats per case")
+    parser.add_argument("--threads", type=int, default=os.cpu_count(),
+                        help="torch threads (default: all cores)")
+    parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: one case, in a subprocess
+    args = parser.parse_args()
+    args.reps = args.reps or (3 if args.quick else 7)
+    if args.case:
+        return _case_main(args)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"torch {torch.__version__}, device {args.device}, {args.threads} threads, "
+          f"load average {load:.1f} on {os.cpu_count()} cores, medians of {args.reps} runs")
+    for name in args.only or SECTIONS:
+        SECTIONS[name](args)
+
+
+if __name__ == "__main__":
+    main()
