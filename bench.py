@@ -4,21 +4,27 @@
     python bench.py --only render      # one section (see SECTIONS)
     python bench.py --quick            # smaller cases, fewer repeats (about a minute on 2 cores)
     python bench.py --device cuda      # any torch device: cpu, cuda, mps
+    python bench.py --threads 1        # torch threads (default: all cores)
 
 Sections
   render           forward and backward of render.rasterize for N in {5k, 20k, 100k} Gaussians
                    at 64^2, 128^2 and 224^2, one camera, SH degree 3: random Gaussians filling the
                    view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
                    CPU peer benchmark, so the numbers compare).
+  model            the tiny preset's forward + backward at B = 4, V = 3, 64^2, and the parameters
+                   and 2-view GMac of the full-scale presets beside the paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
                    N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
-                   overlapping, lifted from two context views' depth maps), 64^2, SH degree 1.
+                   overlapping, lifted from two context views' depth maps), 64^2, SH degree 0 and 1.
 
 Times are medians over repeats of wall-clock time (the backward is timed on a loss of the
 colour, depth and alpha). Peak memory is measured per case in a fresh subprocess: on a CPU the
 growth of the process's peak resident set (ru_maxrss) over its value just before the first
-render, on CUDA torch.cuda.max_memory_allocated. On a shared machine, times vary: the header
-prints the load average next to the core count.
+render, on CUDA torch.cuda.max_memory_allocated. On a machine shared with other jobs,
+multi-threaded times are unreliable: OpenMP threads spin while they wait for a peer that the
+OS has descheduled, which can cost milliseconds per op (5k Gaussians at 64^2 measured 1.6 s
+instead of 30 ms on a loaded 2-core machine). The header prints the load average next to the
+core count; OMP_WAIT_POLICY=PASSIVE python bench.py, or --threads 1, give stable numbers.
 """
 import argparse
 import json
@@ -182,9 +188,45 @@ def bench_training_render(args):
         _row(f"training regime, SH degree {degree}", r)
 
 
+def bench_model(args):
+    """The tiny preset's forward + backward (B = 4, V = 3 at 64^2) and the full-scale presets'
+    parameters and 2-view GMac beside the paper's Tab. "Inference efficiency"."""
+    import nas3r
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    model = nas3r.NAS3R(nas3r.PRESETS["tiny"]).to(device)
+    images = torch.rand(4, 3, 3, 64, 64, device=device)  # (B, V, 3, H, W)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    forward, backward = [], []
+    for _ in range((args.reps or 5) + 1):  # the first run warms up
+        sync()
+        t0 = time.perf_counter()
+        out = model(images, n_context=2)
+        sync()
+        t1 = time.perf_counter()
+        outputs = (out.c2w, out.means, out.scales, out.opacities, out.sh)
+        sum(x.square().mean() for x in outputs).backward()
+        sync()
+        forward.append(t1 - t0)
+        backward.append(time.perf_counter() - t1)
+    fwd, bwd = statistics.median(forward[1:]), statistics.median(backward[1:])
+    print(f"\nmodel: tiny preset, {nas3r.count_params(nas3r.PRESETS['tiny']) / 1e6:.2f} M "
+          f"parameters, B = 4, V = 3 (2 context + 1 target), 64 x 64")
+    print(f"forward {fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, "
+          f"total {(fwd + bwd) * 1e3:.1f} ms")
+    print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
+    paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
+    for name, (p_params, p_gmac) in paper.items():
+        config = nas3r.PRESETS[name]
+        params, gmac = nas3r.count_params(config) / 1e6, nas3r.count_gmacs(config)
+        print(f"{name:8s} {params:11.1f} {p_params:8.1f} {gmac:13.2f} {p_gmac:8.2f}", flush=True)
+
+
 SECTIONS = {
     "render": bench_render,
     "training_render": bench_training_render,
+    "model": bench_model,
 }
 
 
@@ -204,8 +246,10 @@ def main():
     if args.case:
         return _case_main(args)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"torch {torch.__version__}, device {args.device}, {args.threads} threads, "
-          f"load average {load:.1f} on {os.cpu_count()} cores, medians of {args.reps} runs")
+    policy = os.environ.get("OMP_WAIT_POLICY", "default")
+    print(f"torch {torch.__version__}, device {args.device}, {args.threads} threads "
+          f"(OMP_WAIT_POLICY {policy}), load average {load:.1f} on {os.cpu_count()} cores, "
+          f"medians of {args.reps} runs")
     for name in args.only or SECTIONS:
         SECTIONS[name](args)
 

@@ -547,18 +547,18 @@ class _Composite(torch.autograd.Function):
             d_w = torch.bmm(g_out, weights.transpose(1, 2))  # (T, C, L): sum_p w_i dL/dout
             d_fe[:, slots] = d_w.transpose(0, 1).reshape(C, -1)
             h = torch.bmm(fe[:, slots].view(C, T, L).permute(1, 2, 0), g_out)  # (T, L, S) dL/dw
-            d_log_alpha = _log_alpha_grads(blend, weights, h, config)  # (T, L, S)
-            u = (u_c.T @ basis.T).view(T, L, s * s)  # recomputed
-            d_u_coef[:, slots] = basis.T @ u.mul_(d_log_alpha).neg_().view(T * L, -1).T
-            d_rows[:, slots] = row_of.T @ d_log_alpha.view(T * L, -1).T  # rows add to ln alpha
+            minus_d_log = _minus_log_alpha_grads(blend, weights, h, config)  # (T, L, S)
+            u = (u_c.T @ basis.T).view(T, L, s * s)  # recomputed; ln alpha = rows - u^2 / 2
+            d_u_coef[:, slots] = basis.T @ u.mul_(minus_d_log).view(T * L, -1).T
+            d_rows[:, slots] = -(row_of.T @ minus_d_log.view(T * L, -1).T)
         d_g = _footprint_grads(g, local, d_u_coef, d_rows)  # (6, P)
         d_params = torch.zeros_like(params).index_add_(1, plan.gids, d_g)
         d_feats = torch.zeros_like(feats).index_add_(1, plan.gids, d_fe)
         return d_params[:, :-1], d_feats[:, :-1], None, None, None
 
 
-def _log_alpha_grads(blend, weights, h, config):
-    """dL/d(ln alpha) (T, L, S) of one block from w_i and h_i = dL/dw_i, (T, L, S) each.
+def _minus_log_alpha_grads(blend, weights, h, config):
+    """-dL/d(ln alpha) (T, L, S) of one block from w_i and h_i = dL/dw_i, (T, L, S) each.
 
     dL/dalpha_k = T_k h_k - sum_{i > k} w_i h_i / (1 - alpha_k) (module docstring, step 5). It
     vanishes by itself after the stop (T_k = 0 there, and so are all w_i behind). The clamp
@@ -569,7 +569,7 @@ def _log_alpha_grads(blend, weights, h, config):
     behind = cum[:, -1:] - cum  # sum_{i > k} w_i h_i, exactly 0 after the stop
     d_alpha = torch.addcdiv(blend.trans * h, behind, 1 - blend.alpha, value=-1)
     minus_free = F.threshold(-blend.alpha, -config.alpha_max, 0.0)  # -alpha if unclamped, else 0
-    return d_alpha.mul_(minus_free).neg_()
+    return d_alpha.mul_(minus_free)
 
 
 # ----------------------------------------------------------------------------- public entry

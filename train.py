@@ -58,9 +58,9 @@ class TrainConfig:
     flip_prob: float = 0.5           # chance of a horizontal mirror per scene
     # optimisation (AdamW and schedule of the authors' code)
     batch_size: int = 4              # scenes per step, per process
-    max_steps: int = 6000            # optimiser steps; also the end of the cosine schedule
+    max_steps: int = 4000            # optimiser steps; also the end of the cosine schedule
     stop_step: int = 0               # stop early at this step (checkpointed; schedule unchanged)
-    max_minutes: float = 0.0         # stop (checkpointed) after this wall time; 0: no limit
+    max_minutes: float = 30.0        # stop (checkpointed) after this wall time; 0: no limit
     lr: float = 3e-4                 # peak learning rate (paper: 1e-4, MASt3R variant 5e-5)
     warmup_steps: int = 300          # linear warm-up from lr * warmup_start (paper: 2000)
     warmup_start: float = 1 / 2000   # warm-up starts at this fraction of lr
@@ -78,40 +78,32 @@ class TrainConfig:
     seed: int = 0                    # model init and data stream
     out_dir: str = "runs/tiny"       # checkpoint, curves, strips
     resume: bool = False             # continue from out_dir/ckpt.pt
-    log_every: int = 50              # steps between log lines
-    val_every: int = 1000            # steps between validations on held-out scenes; 0: never
+    log_every: int = 100             # steps between log lines
+    val_every: int = 500             # steps between validations on held-out scenes; 0: never
     val_scenes: int = 24             # held-out procedural scenes per validation
     ckpt_every: int = 500            # steps between checkpoints
     device: str = "auto"             # "auto" (cuda, mps, cpu) or a torch device string
     threads: int = 0                 # CPU threads per process; 0: cores / processes
 
 
-# The paper's full-scale runs beside the CPU demo. Model overrides go into "model_overrides".
+# The paper's full-scale runs beside the CPU demo: (TrainConfig, NAS3RConfig overrides).
+def _paper_run(name, **fields):
+    """A full-scale run with the authors' schedule: paper curriculum, 2000 warm-up steps."""
+    base = dict(model="vggt", data="data/re10k", curriculum="paper", batch_size=10,
+                max_steps=400_000, max_minutes=0.0, lr=1e-4, warmup_steps=2000, log_every=100,
+                val_every=10_000, ckpt_every=5000, out_dir=f"runs/{name}")
+    return TrainConfig(**{**base, **fields})
+
+
+GPU = {"grad_checkpoint": True, "bf16": True}
 PRESETS = {
     "tiny": (TrainConfig(), {}),
-    "re10k": (TrainConfig(model="vggt", data="data/re10k", curriculum="paper", batch_size=10,
-                          max_steps=400_000, lr=1e-4, warmup_steps=2000, log_every=100,
-                          val_every=10_000, ckpt_every=5000, out_dir="runs/re10k"),
-              {"grad_checkpoint": True, "bf16": True}),
-    "re10k_mast3r": (TrainConfig(model="mast3r", data="data/re10k", curriculum="paper",
-                                 ramp_steps=150_000, batch_size=16, max_steps=300_000, lr=5e-5,
-                                 warmup_steps=2000, log_every=100, val_every=10_000,
-                                 ckpt_every=5000, out_dir="runs/re10k_mast3r"),
-                     {"grad_checkpoint": True, "bf16": True}),
-    "dl3dv": (TrainConfig(model="vggt", data="data/dl3dv", curriculum="paper", batch_size=10,
-                          max_steps=400_000, lr=1e-4, warmup_steps=2000, log_every=100,
-                          val_every=10_000, ckpt_every=5000, out_dir="runs/dl3dv"),
-              {"grad_checkpoint": True, "bf16": True}),
-    "re10k_10view": (TrainConfig(model="vggt", data="data/re10k", curriculum="paper",
-                                 n_context=10, batch_size=2, max_steps=400_000, lr=1e-4,
-                                 warmup_steps=2000, log_every=100, val_every=10_000,
-                                 ckpt_every=5000, out_dir="runs/re10k_10view"),
-                     {"grad_checkpoint": True, "bf16": True}),
-    "re10k_intrinsics": (TrainConfig(model="vggt", data="data/re10k", curriculum="paper",
-                                     batch_size=10, max_steps=400_000, lr=1e-4, warmup_steps=2000,
-                                     log_every=100, val_every=10_000, ckpt_every=5000,
-                                     out_dir="runs/re10k_intrinsics"),
-                         {"grad_checkpoint": True, "bf16": True, "known_intrinsics": True}),
+    "re10k": (_paper_run("re10k"), GPU),
+    "re10k_mast3r": (_paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
+                                batch_size=16, max_steps=300_000, lr=5e-5), GPU),
+    "dl3dv": (_paper_run("dl3dv", data="data/dl3dv"), GPU),
+    "re10k_10view": (_paper_run("re10k_10view", n_context=10, batch_size=2), GPU),
+    "re10k_intrinsics": (_paper_run("re10k_intrinsics"), {**GPU, "known_intrinsics": True}),
 }
 
 
@@ -344,28 +336,27 @@ def unwrap(model):
 # ----------------------------------------------------------------------------- pictures
 
 def save_curves(history, path):
-    """Training loss and PSNR, and validation PSNR / pose AUC@20 beside their baselines."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Training loss and PSNR, and validation PSNR / pose AUC@20 beside their baselines (PNG).
+    Drawn on a bare matplotlib Figure, so a notebook's plotting backend is left alone."""
+    from matplotlib.figure import Figure
     train = [h for h in history if "loss" in h]
     val = [h for h in history if "val" in h]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig = Figure(figsize=(13, 3.6))
+    axes = fig.subplots(1, 3)
     axes[0].semilogy([h["step"] for h in train], [h["loss"] for h in train])
     axes[0].set(title="training loss", xlabel="step")
     axes[1].plot([h["step"] for h in train], [h["psnr"] for h in train], label="train targets")
-    for key, label, style in (("psnr", "held-out", "o-"), ("psnr_baseline", "copy nearest context", "--")):
-        axes[1].plot([h["step"] for h in val], [h["val"][key] for h in val], style, label=label)
+    curves = {1: (("psnr", "held-out", "o-"), ("psnr_baseline", "copy nearest context", "--")),
+              2: (("auc@20", "model AUC@20", "o-"), ("auc@20_baseline", "pose prior AUC@20", "--"),
+                  ("rot_err", "median rot. err (deg)", "s-"))}
+    for i, rows in curves.items():
+        for key, label, style in rows:
+            axes[i].plot([h["step"] for h in val], [h["val"][key] for h in val], style, label=label)
+        axes[i].legend()
     axes[1].set(title="target PSNR (dB)", xlabel="step")
-    axes[1].legend()
-    for key, label, style in (("auc@20", "model AUC@20", "o-"), ("auc@20_baseline", "pose prior AUC@20", "--"),
-                              ("rot_err", "median rot. err (deg)", "s-")):
-        axes[2].plot([h["step"] for h in val], [h["val"][key] for h in val], style, label=label)
     axes[2].set(title="held-out pose", xlabel="step")
-    axes[2].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 @torch.no_grad()
@@ -479,8 +470,6 @@ def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_si
     end = min(cfg.max_steps, cfg.stop_step) if cfg.stop_step else cfg.max_steps
     t_start, window, first = time.time(), [], step
     skipped = sum(1 for h in history if h.get("skipped_step"))
-    save = lambda: rank == 0 and save_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream,
-                                                 step, history, cfg, model_cfg)
     while step < end:
         t0 = time.time()
         batch = stream.next(step).to(device)
@@ -498,8 +487,9 @@ def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_si
             history.append({"step": step, "val": v})
             log(format_val(step, v))
         timed_out = cfg.max_minutes and time.time() - t_start > 60 * cfg.max_minutes
-        if step % cfg.ckpt_every == 0 or step == end or timed_out:
-            save()
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == end or timed_out):
+            save_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream, step, history, cfg,
+                            model_cfg)
         if timed_out:
             log(f"stopping at step {step}: --max_minutes {cfg.max_minutes} reached")
             break
