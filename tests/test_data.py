@@ -22,15 +22,6 @@ from render import intrinsics, invert_rigid
 
 # ----------------------------------------------------------------------------- helpers
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors run faster on one thread, and the test machines' cores are shared."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def hand_scene(lo, hi, boxes=(), spheres=()):
     """A SceneSpec with our own geometry (textures borrowed from procedural scene 0)."""
     base = data.build_spec(0, "room", 2, data.ProceduralConfig())

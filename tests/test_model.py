@@ -37,15 +37,6 @@ MICRO = {
 FIELDS = ("c2w", "K", "depth", "means", "quats", "scales", "opacities", "sh")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These models are small: one thread is as fast as two and immune to a busy shared CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make_model(arch="vggt", seed=0, cameras=True, **changes):
     """A micro model; with cameras=True its camera head is perturbed away from the identity init
     (zero last-layer weights would make every pose input-independent and the tests toothless)."""

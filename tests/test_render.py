@@ -18,16 +18,6 @@ import render
 from render import RasterConfig
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: a second thread only adds synchronisation, and on a machine shared
-    with other jobs it can make each op wait for a descheduled thread (seconds, not ms)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 # ----------------------------------------------------------------------------- the reference
 
 def rotate_by_quaternion(q, v):
