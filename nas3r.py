@@ -47,6 +47,7 @@ Conventions (shape letters, OpenCV cameras, c2w/w2c, K in pixels with pixel cent
 quaternions, z-depth) are written once, in render.py's docstring.
 """
 import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -930,7 +931,10 @@ def count_gmacs(config, n_views=2):
     of them context views as in the paper's 2-view timing. Counted on the meta device with
     torch.utils.flop_counter, which counts matrix products (attention via its bmm decomposition
     there), convolutions and transposed convolutions; GMac = FLOPs / 2. Normalisation,
-    activations and interpolation are not counted (the usual convention)."""
+    activations and interpolation are not counted (the usual convention). The compute flags
+    (bf16, checkpointing) do not change the count and are switched off: autocast has no meta
+    device."""
+    config = dataclasses.replace(config, bf16=False, grad_checkpoint=False)
     H, W = config.image_size
     with torch.device("meta"):
         model = NAS3R(config)

@@ -395,6 +395,14 @@ def test_full_scale_presets_match_the_paper(preset, params, gmacs):
     assert abs(count_gmacs(PRESETS[preset], n_views=2) / gmacs - 1) < 0.10
 
 
+def test_compute_flags_do_not_change_the_counts():
+    """The GPU presets turn on bf16 and checkpointing; the counts are those of the bare model."""
+    config = PRESETS["tiny"]
+    flagged = dataclasses.replace(config, bf16=True, grad_checkpoint=True)
+    assert count_params(flagged) == count_params(config)
+    assert count_gmacs(flagged) == count_gmacs(config)
+
+
 def test_meta_device_counts_equal_counts_on_a_real_model():
     config = PRESETS["tiny"]
     model = NAS3R(config)
