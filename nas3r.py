@@ -468,7 +468,7 @@ class CrossDecoder(nn.Module):
         x = self.embed(patches)  # (B, V, P, D)
         if self.intrinsics_embed is not None:
             x = torch.cat([self.intrinsics_embed(K_token)[:, :, None].to(x.dtype), x], dim=2)
-        T, D, S = x.shape[2], x.shape[3], x.shape[2] - P
+        D, S = x.shape[3], x.shape[2] - P  # S special tokens in front of the P patches
         rope = rope_tables(token_positions(*grid, S, x.device), D // self.c.dec_heads,
                            self.c.rope_freq, x.dtype)
         allowed = cross_view_mask(V, n_context, self.c.mask_attention, x.device)  # (V, V)

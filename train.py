@@ -28,9 +28,8 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Optional
 
 import torch
 import torch.distributed as dist
