@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import data
+import eval as evaluation
 import nas3r
 import train
 
@@ -171,3 +172,21 @@ def test_no_curriculum_uses_the_final_gaps_from_the_start():
     assert sampler.gap_bounds(0) == (base.gap_min_end, base.gap_max_end)
     ramped = train.make_sampler(train.TrainConfig())
     assert ramped.gap_bounds(0) == (base.gap_min_start, base.gap_max_start)
+
+
+def test_loss_terms_mse_lpips_and_the_ssim_stand_in():
+    """loss = MSE + gamma LPIPS + w (1 - SSIM), each term switched by its weight."""
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(2, 1, 3, 16, 16, generator=g)  # (B, Vt, 3, H, W)
+    color = torch.rand(2, 1, 16, 16, 3, generator=g)   # (B, Vt, H, W, 3), as rasterize returns
+    pred = color.permute(0, 1, 4, 2, 3)
+    mse = (pred - target).square().mean()
+    plain = train.TrainConfig()
+    loss, got_mse = train.photometric_loss(color, target, None, plain)
+    assert torch.allclose(loss, mse) and torch.allclose(got_mse, mse)
+    fake_lpips = lambda a, b: (a - b).abs().mean(dim=(-3, -2, -1))  # any (B, Vt) distance
+    loss, _ = train.photometric_loss(color, target, fake_lpips, plain)
+    assert torch.allclose(loss, mse + 0.05 * fake_lpips(pred, target).mean())
+    with_ssim = train.TrainConfig(ssim_weight=0.2)
+    loss, _ = train.photometric_loss(color, target, None, with_ssim)
+    assert torch.allclose(loss, mse + 0.2 * (1 - evaluation.ssim(pred, target).mean()))
