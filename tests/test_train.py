@@ -190,3 +190,11 @@ def test_loss_terms_mse_lpips_and_the_ssim_stand_in():
     with_ssim = train.TrainConfig(ssim_weight=0.2)
     loss, _ = train.photometric_loss(color, target, None, with_ssim)
     assert torch.allclose(loss, mse + 0.2 * (1 - evaluation.ssim(pred, target).mean()))
+
+
+def test_max_minutes_stops_with_a_checkpoint(tmp_path):
+    """A wall-time limit ends the run after the step that crosses it, checkpointed for --resume."""
+    train.main(MICRO + ["--out_dir", str(tmp_path), "--max_steps", "5", "--max_minutes", "1e-9",
+                        "--ckpt_every", "100"])
+    assert torch.load(tmp_path / "ckpt.pt", weights_only=True)["step"] == 1
+    assert (tmp_path / "curves.png").stat().st_size > 0 and (tmp_path / "strip.png").is_file()
