@@ -791,13 +791,15 @@ def nearest_context(context, target):
 
 def run_model(model, images, n_context, K=None):
     """Model output and target renders.  images (B, V, 3, H, W); K (B, V, 3, 3) or None.
+    train.py's steps call it too, with the DDP-wrapped model under torchrun.
 
     The ground-truth K is passed only to a model built with known intrinsics (NAS3R-I); the
     uncalibrated model predicts its own. The targets are rendered from the context Gaussians
     with the targets' *predicted* cameras. Returns (NAS3ROutput, RenderOutput or None when
     there are no targets).
     """
-    K = K if model.config.known_intrinsics else None
+    config = getattr(model, "module", model).config  # the model, or the model inside DDP
+    K = K if config.known_intrinsics else None
     if images.shape[1] == n_context:
         return model.reconstruct(images, K), None
     out = model(images, n_context=n_context, intrinsics=K)

@@ -38,7 +38,6 @@ import torch.nn.functional as F
 import data
 import eval as evaluation
 import nas3r
-import render
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -240,14 +239,6 @@ def load_lpips(cfg, rank):
 
 # ----------------------------------------------------------------------------- one step
 
-def render_targets(out, n_context, image_size):
-    """Render the context Gaussians into the target views with their predicted cameras.
-    Returns RenderOutput with color (B, Vt, H, W, 3), depth and alpha (B, Vt, H, W)."""
-    w2c = render.invert_rigid(out.c2w[:, n_context:])  # (B, Vt, 4, 4)
-    return render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
-                            w2c, out.K[:, n_context:], image_size)
-
-
 def photometric_loss(color, target, lpips, cfg):
     """MSE + gamma LPIPS (+ the SSIM stand-in). color (B, Vt, H, W, 3), target (B, Vt, 3, H, W).
     Returns (loss, mse) as 0-dim tensors."""
@@ -274,17 +265,12 @@ def guard_and_clip(params, cfg):
     return True, norm.item()
 
 
-def known_intrinsics(model, batch):
-    """The data's K (B, V, 3, 3) for a NAS3R-I model (known_intrinsics), else None."""
-    return batch.K if unwrap(model).config.known_intrinsics else None
-
-
-def train_step(model, optimizer, batch, lpips, cfg, step, image_size):
+def train_step(model, optimizer, batch, lpips, cfg, step):
     """One optimiser step on one batch. Returns a dict of float statistics."""
     for group in optimizer.param_groups:
         group["lr"] = lr_at(step, cfg)
-    out = model(batch.images, batch.n_context, intrinsics=known_intrinsics(model, batch))
-    rendered = render_targets(out, batch.n_context, image_size)
+    # the targets rendered with their predicted cameras (K only reaches a NAS3R-I model)
+    _, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -324,7 +310,7 @@ def load_checkpoint(path, model, optimizer, stream, model_cfg):
     optimizer.load_state_dict(state["optimizer"])
     stream.load_state_dict(state["stream"])
     torch.set_rng_state(state["rng"]["torch"])
-    random.setstate((3, tuple(state["rng"]["python"]), None))
+    random.setstate((3, tuple(state["rng"]["python"]), None))  # (version, Mersenne state, gauss)
     return state["step"], state["history"]
 
 
@@ -359,16 +345,15 @@ def save_curves(history, path):
 
 
 @torch.no_grad()
-def save_strip(path, model, batch, image_size):
+def save_strip(path, model, batch):
     """render | target | depth of the first target of up to 4 scenes, one row each (PNG)."""
     import imageio.v3 as iio
     model.eval()
-    out = model(batch.images, batch.n_context, intrinsics=known_intrinsics(model, batch))
-    rendered = render_targets(out, batch.n_context, image_size)
+    _, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
     model.train()
     rows = []
     for b in range(min(4, batch.images.shape[0])):
-        depth = rendered.depth[b, 0] / rendered.alpha[b, 0].clamp(min=1e-6)
+        depth = rendered.normalized_depth()[b, 0]  # (H, W) depth of the visible surface
         d = (depth - depth.min()) / (depth.max() - depth.min() + 1e-8)
         rows.append(torch.cat([rendered.color[b, 0].clamp(0, 1),
                                batch.images[b, batch.n_context].permute(1, 2, 0),
@@ -410,8 +395,7 @@ def format_eta(seconds):
 
 
 def main(argv=None):
-    train_cfg, model_cfg = parse_args(argv)
-    cfg = train_cfg
+    cfg, model_cfg = parse_args(argv)
     rank, world_size, device = setup_device(cfg)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -445,7 +429,7 @@ def main(argv=None):
     log(f"NAS3R {cfg.model}: {n_params / 1e6:.2f} M parameters on {device} x{world_size}, "
         f"{image_size[0]}x{image_size[1]}, batch {cfg.batch_size} x {cfg.n_context}+"
         f"{cfg.n_target} views, steps {step} -> {cfg.max_steps}")
-    run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_size, device,
+    run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, device,
         rank, test, index, pose_prior, log)
     if world_size > 1:
         log(f"ranks in sync: {ranks_in_sync(model)}")
@@ -462,7 +446,7 @@ def ranks_in_sync(model):
     return bool(torch.equal(lo, hi))
 
 
-def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_size, device,
+def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, device,
         rank, test, index, pose_prior, log):
     """The training loop: steps, log lines, validation, checkpoints and pictures."""
     out_dir = Path(cfg.out_dir)
@@ -472,7 +456,7 @@ def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_si
     while step < end:
         t0 = time.time()
         batch = stream.next(step).to(device)
-        stats = train_step(model, optimizer, batch, lpips, cfg, step, image_size)
+        stats = train_step(model, optimizer, batch, lpips, cfg, step)
         step += 1
         skipped += stats["skipped"]
         if stats["skipped"]:
@@ -494,7 +478,7 @@ def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, image_si
             break
     if rank == 0:
         save_curves(history, out_dir / "curves.png")
-        save_strip(out_dir / "strip.png", unwrap(model), stream.next(end).to(device), image_size)
+        save_strip(out_dir / "strip.png", unwrap(model), stream.next(end).to(device))
         (out_dir / "history.json").write_text(json.dumps(history, indent=0))
         log(f"done: {out_dir}/ckpt.pt, curves.png, strip.png, history.json")
 

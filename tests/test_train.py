@@ -37,7 +37,7 @@ def test_tiny_preset_lowers_the_loss():
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
     train_set, _, _ = train.make_datasets(cfg, model_cfg.image_size)
     batch = data.TrainStream(train_set, train.make_sampler(cfg), cfg.batch_size, 0).next(0)
-    losses = [train.train_step(model, optimizer, batch, None, cfg, s, model_cfg.image_size)["loss"]
+    losses = [train.train_step(model, optimizer, batch, None, cfg, s)["loss"]
               for s in range(30)]
     assert losses[-1] < 0.8 * losses[0], losses
 
@@ -53,12 +53,12 @@ def test_nan_gradient_skips_the_step(tmp_path):
     victim = max(model.parameters(), key=lambda p: p.numel())  # certainly used and non-empty
     handle = victim.register_hook(lambda g: g.index_fill(0, torch.tensor([0]), float("nan")))
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    stats = train.train_step(model, optimizer, batch, None, cfg, 10, model_cfg.image_size)
+    stats = train.train_step(model, optimizer, batch, None, cfg, 10)
     assert stats["skipped"]
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     assert not optimizer.state  # Adam moments were never touched
     handle.remove()
-    stats = train.train_step(model, optimizer, batch, None, cfg, 10, model_cfg.image_size)
+    stats = train.train_step(model, optimizer, batch, None, cfg, 10)
     assert not stats["skipped"] and any(not torch.equal(before[k], v)
                                         for k, v in model.state_dict().items())
 
