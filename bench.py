@@ -27,6 +27,7 @@ instead of 30 ms on a loaded 2-core machine). The header prints the load average
 core count; OMP_WAIT_POLICY=PASSIVE python bench.py, or --threads 1, give stable numbers.
 """
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -189,32 +190,36 @@ def bench_training_render(args):
 
 
 def bench_model(args):
-    """The tiny preset's forward + backward (B = 4, V = 3 at 64^2) and the full-scale presets'
-    parameters and 2-view GMac beside the paper's Tab. "Inference efficiency"."""
+    """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
+    its cost volume, and the full-scale presets' parameters and 2-view GMac beside the paper's
+    Tab. "Inference efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    torch.manual_seed(0)
-    model = nas3r.NAS3R(nas3r.PRESETS["tiny"]).to(device)
     images = torch.rand(4, 3, 3, 64, 64, device=device)  # (B, V, 3, H, W)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    forward, backward = [], []
-    for _ in range((args.reps or 5) + 1):  # the first run warms up
-        sync()
-        t0 = time.perf_counter()
-        out = model(images, n_context=2)
-        sync()
-        t1 = time.perf_counter()
-        outputs = (out.c2w, out.means, out.scales, out.opacities, out.sh)
-        sum(x.square().mean() for x in outputs).backward()
-        sync()
-        forward.append(t1 - t0)
-        backward.append(time.perf_counter() - t1)
-    fwd, bwd = statistics.median(forward[1:]), statistics.median(backward[1:])
-    print(f"\nmodel: tiny preset, {nas3r.count_params(nas3r.PRESETS['tiny']) / 1e6:.2f} M "
-          f"parameters, B = 4, V = 3 (2 context + 1 target), 64 x 64")
-    print(f"forward {fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, "
-          f"total {(fwd + bwd) * 1e3:.1f} ms")
+    tiny = nas3r.PRESETS["tiny"]
+    variants = {"tiny preset": tiny,  # and the paper's plain model at the same size, beside it
+                "tiny, correlation_radius 0": dataclasses.replace(tiny, correlation_radius=0)}
+    print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64")
+    for name, config in variants.items():
+        torch.manual_seed(0)
+        model = nas3r.NAS3R(config).to(device)
+        forward, backward = [], []
+        for _ in range((args.reps or 5) + 1):  # the first run warms up
+            sync()
+            t0 = time.perf_counter()
+            out = model(images, n_context=2)
+            sync()
+            t1 = time.perf_counter()
+            outputs = (out.c2w, out.means, out.scales, out.opacities, out.sh)
+            sum(x.square().mean() for x in outputs).backward()
+            sync()
+            forward.append(t1 - t0)
+            backward.append(time.perf_counter() - t1)
+        fwd, bwd = statistics.median(forward[1:]), statistics.median(backward[1:])
+        print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
+              f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
     for name, (p_params, p_gmac) in paper.items():

@@ -40,6 +40,12 @@ footprint by default (gaussian_parameters); RoPE instead of DINOv2's position ta
 a single context view in the CroCo decoder cross-attends to itself (cross_view_mask); the mask
 is applied in every cross-view attention, the camera head's included, so the invariance is exact.
 
+Measures for the tiny scale, off in the paper's presets: correlation_radius > 0 adds a
+parameter-free cost volume of each view against view 0 (correlation_features) to the patch tokens
+and, summarised per image quarter (correlation_summary), to the camera head's input; the tiny
+preset uses it because without it the tiny camera tokens learnt no pose at all in our runs (README).
+translation_scale multiplies the predicted translations.
+
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
 
@@ -115,6 +121,14 @@ class NAS3RConfig:
     pixel_colour: bool = True        # add the input pixel's colour to the predicted SH DC term
     mask_attention: bool = True      # False: targets leak into the context outputs (ablation)
     known_intrinsics: bool = False   # NAS3R-I: given intrinsics enter the decoder as a token
+    translation_scale: float = 1.0   # multiplies the camera head's translations: with it the
+    #                                  zero-initialised translations reach the depth range's scale
+    #                                  sooner, so depth need not shrink to the near bound to match
+    #                                  them (a measure for the tiny scale); 1: the paper
+    correlation_radius: int = 0      # > 0: a parameter-free cost volume against view 0 (shifts
+    #                                  up to this many pixels) enters the patch tokens and, pooled
+    #                                  over 2 x 2 image quarters, the camera head: a measure for
+    #                                  the tiny scale (correlation_features); 0: off (the paper)
     # compute
     grad_checkpoint: bool = False    # recompute transformer blocks in backward (saves memory)
     bf16: bool = False               # bf16 autocast in encoder and decoder; heads stay fp32
@@ -144,6 +158,10 @@ class NAS3RConfig:
             raise ValueError(f"dpt_hooks: expected 4 depths in 0..{top}, got {self.dpt_hooks}")
         if self.camera_iterations < 1:
             raise ValueError(f"camera_iterations: expected >= 1, got {self.camera_iterations}")
+        if not self.translation_scale > 0:
+            raise ValueError(f"translation_scale: expected > 0, got {self.translation_scale}")
+        if self.correlation_radius < 0:
+            raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
         if len(self.dpt_layer_dims) != 4:
             raise ValueError(f"dpt_layer_dims: expected 4 values, got {self.dpt_layer_dims}")
 
@@ -157,7 +175,11 @@ PRESETS = {
     # three 64 px views cannot pin down view-dependent colour, it would only be one more escape.
     # Depth in [0.5, 10] (the prototype's): the procedural scenes are a few units across, and
     # starting at their scale spares the camera head growing its translations 10x from zero.
-    "tiny": NAS3RConfig(near=0.5, far=10.0),
+    # One measure beyond the paper, the cost volume of correlation_features (radius 8 px): at
+    # this scale the camera tokens alone learnt no pose in 600 steps even with the true poses
+    # as supervision (README, "What the tiny scale needs"); --correlation_radius 0 is the plain
+    # model.
+    "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -620,17 +642,20 @@ class CameraTrunkHead(nn.Module):
         self.embed_pose = nn.Linear(self.n_out, dim)
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * dim))
         self.adaln_norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.trunk = nn.ModuleList(Block(dim, c.camera_heads, c.mlp_ratio, layerscale=0.01)
+        self.trunk = nn.ModuleList(Block(dim, c.camera_heads, c.mlp_ratio, layerscale=c.dec_layerscale)
                                    for _ in range(c.camera_depth))
         self.trunk_norm = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, c.dec_dim, self.n_out)
         identity = [0, 0, 0, 1, 0, 0, 0, IDENTITY_FOV]  # t = 0, q = (1, 0, 0, 0), fov
         init_output(self.mlp.fc2, [b / self.iterations for b in identity])
 
-    def forward(self, tokens, n_context=None):
-        """tokens (B, V, 2 dec_dim) camera tokens; n_context: int (masked) or None -> (B, V, 8)."""
+    def forward(self, tokens, n_context=None, extra=None):
+        """tokens (B, V, 2 dec_dim) camera tokens; n_context: int (masked) or None; extra
+        (B, V, 2 dec_dim) or None, added after the token's LayerNorm -> (B, V, 8)."""
         B, V, _ = tokens.shape
         tokens, pose = self.token_norm(tokens), None
+        if extra is not None:
+            tokens = tokens + extra
         for _ in range(self.iterations):
             previous = self.embed_pose(self.empty_pose if pose is None else pose.detach())
             shift, scale, gate = self.modulation(previous).chunk(3, dim=-1)  # (B or 1, V or 1, dim)
@@ -672,9 +697,10 @@ class CameraMLPHead(nn.Module):
         self.out = nn.Linear(D // 4, self.n_out)
         init_output(self.out, [1, 0, 0, 0, 1, 0, 0, 0, 0, IDENTITY_FOV])
 
-    def forward(self, tokens, n_context=None):
-        """tokens (B, V, D) pooled per view; no cross-view mixing, so n_context is not needed."""
-        return self.out(self.mlp(tokens))  # (B, V, 10)
+    def forward(self, tokens, n_context=None, extra=None):
+        """tokens (B, V, D) pooled per view; no cross-view mixing, so n_context is not needed;
+        extra (B, V, D) or None is added to them."""
+        return self.out(self.mlp(tokens if extra is None else tokens + extra))  # (B, V, 10)
 
     @staticmethod
     def decode(encoding):
@@ -780,6 +806,52 @@ def gaussian_parameters(raw, depth, K, images, c):
     return opacity[..., 0].sigmoid(), scales, F.normalize(rotation, dim=-1), sh
 
 
+# ----------------------------------------------------------------------------- correlation
+
+def correlation_shifts(radius):
+    """The (dy, dx) pixel shifts in [-radius, radius] with step max(1, radius // 4), row-major:
+    a 9 x 9 grid when radius is a multiple of 4 (radius 8: every second pixel)."""
+    step = max(1, radius // 4)
+    offsets = range(-(radius // step) * step, radius + 1, step)
+    return [(dy, dx) for dy in offsets for dx in offsets]
+
+
+def correlation_features(images, radius, patch_size, window=5):
+    """A cost volume against view 0, as classical flow and pose networks feed their regressors.
+
+    Each view's grey image g_v is normalised locally (mean and standard deviation over a
+    window x window box), and for every shift d of correlation_shifts(radius) the product
+    g_v(x) g_0(x + d) is averaged over each patch: near 1 where the patch reappears in view 0
+    shifted by d. Parameter-free and computed without gradient (the images carry none).
+    Views other than 0 read only their own image and view 0's, so no target reaches a context
+    view. images (B, V, 3, H, W) -> (B, V, P, S), P = (H / p)(W / p) patches, S shifts.
+    """
+    B, V, _, H, W = images.shape
+    grey = images.mean(2)  # (B, V, H, W)
+    box = lambda x: F.avg_pool2d(x, window, 1, window // 2, count_include_pad=False)
+    mu = box(grey)
+    sigma = (box(grey * grey) - mu * mu).clamp_min(0).sqrt()
+    g = (grey - mu) / (sigma + 0.02)  # (B, V, H, W); 0.02: flat regions stay near 0
+    r = radius
+    ref = F.pad(g[:, :1], (r, r, r, r), mode="replicate")  # (B, 1, H + 2r, W + 2r)
+    out = [F.avg_pool2d(g * ref[..., r + dy:r + dy + H, r + dx:r + dx + W], patch_size)
+           for dy, dx in correlation_shifts(radius)]  # each (B, V, H / p, W / p)
+    return torch.stack(out, -1).flatten(2, 3)  # (B, V, P, S)
+
+
+def correlation_summary(cost, grid, radius, temperature=0.02):
+    """What the camera head reads of the cost volume: for each image quarter its mean cost per
+    shift, and its soft-argmax shift (dy, dx) / radius under softmax(cost / temperature), so a
+    rotation, nearly a uniform shift, is a linear readout. cost (B, V, P, S), P = h w of grid
+    -> (B, V, 4 S + 8)."""
+    B, V, P, S = cost.shape
+    maps = cost.movedim(-1, 2).unflatten(-1, grid).flatten(0, 1)  # (B V, S, h, w)
+    quarters = F.adaptive_avg_pool2d(maps, 2).flatten(2).transpose(1, 2)  # (B V, 4, S)
+    shifts = cost.new_tensor(correlation_shifts(radius)) / radius  # (S, 2)
+    expected = (quarters / temperature).softmax(-1) @ shifts  # (B V, 4, 2)
+    return torch.cat([quarters.flatten(1), expected.flatten(1)], -1).unflatten(0, (B, V))
+
+
 # ----------------------------------------------------------------------------- the model
 
 @dataclass
@@ -818,6 +890,12 @@ class NAS3R(nn.Module):
         self.depth_head = dpt(1) if c.centres == "depth" else None
         self.point_head = dpt(3) if c.centres == "points" or c.point_head else None
         self.gaussian_head = dpt(8 + 3 * (c.sh_degree + 1) ** 2, image_branch=True)
+        self.correlation_embed = self.correlation_camera = None
+        if c.correlation_radius:
+            n_shifts = len(correlation_shifts(c.correlation_radius))
+            self.correlation_embed = nn.Linear(n_shifts, c.enc_dim)
+            self.correlation_camera = per_view(lambda: nn.Linear(
+                4 * n_shifts + 8, c.dec_dim if croco else 2 * c.dec_dim))
 
     def forward(self, images, n_context, intrinsics=None):
         """images (B, V, 3, H, W) in [0, 1], ordered [context..., target...]; n_context: the
@@ -862,18 +940,30 @@ class NAS3R(nn.Module):
 
     def tokens(self, normed, n_context, K_token):
         """Encoder and decoder: normed (B, V, 3, H, W) -> hooks {depth: (B, V, P, C)},
-        camera features (B, V, C'), in the input's dtype."""
+        camera features (B, V, C') in the input's dtype, the patch grid, and the cost volume
+        pooled over image quarters (B, V, 4 S) with correlation_radius (else None)."""
         B, V, _, H, W = normed.shape
         grid = (H // self.config.patch_size, W // self.config.patch_size)
         with self.autocast(normed):
             patches = self.encoder(normed.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, P, enc_dim)
+            quarters = None
+            if self.correlation_embed is not None:
+                with torch.no_grad():
+                    cost = correlation_features(normed, self.config.correlation_radius,
+                                                self.config.patch_size)  # (B, V, P, S)
+                patches = patches + self.correlation_embed(cost.to(patches.dtype))
+                quarters = correlation_summary(cost, grid, self.config.correlation_radius)
             hooks, camera = self.decoder(patches, grid, n_context, K_token)
-        return {i: t.to(normed.dtype) for i, t in hooks.items()}, camera.to(normed.dtype), grid
+        return ({i: t.to(normed.dtype) for i, t in hooks.items()}, camera.to(normed.dtype), grid,
+                quarters)
 
-    def cameras(self, camera_tokens, n_context, image_size, intrinsics):
-        """Camera head -> c2w (B, V, 4, 4) relative to view 0 and K (B, V, 3, 3)."""
+    def cameras(self, camera_tokens, n_context, image_size, intrinsics, quarters=None):
+        """Camera head -> c2w (B, V, 4, 4) relative to view 0 and K (B, V, 3, 3); quarters
+        (B, V, 4 S) the pooled cost volume, or None."""
         mask = n_context if self.config.mask_attention else None
-        R, t, fov = self.decode_pose(self.camera_head(camera_tokens, mask))
+        extra = None if quarters is None else self.correlation_camera(quarters.to(camera_tokens))
+        R, t, fov = self.decode_pose(self.camera_head(camera_tokens, mask, extra))
+        t = t * self.config.translation_scale
         if intrinsics is None:  # one focal per scene, from view 0's fov (the official code)
             intrinsics = intrinsics_from_fov(fov[:, 0], image_size, t.shape[1])
         return relative_c2w(R, t), intrinsics
@@ -904,8 +994,8 @@ class NAS3R(nn.Module):
         K_token = None
         if self.config.known_intrinsics:
             K_token = normalised_intrinsics(intrinsics, (H, W))  # (B, V, 9)
-        hooks, camera_tokens, grid = self.tokens(normed, n_context, K_token)
-        c2w, K = self.cameras(camera_tokens, n_context, (H, W), intrinsics)
+        hooks, camera_tokens, grid, quarters = self.tokens(normed, n_context, K_token)
+        c2w, K = self.cameras(camera_tokens, n_context, (H, W), intrinsics, quarters)
         ctx = slice(0, n_context)  # only context views get depth and Gaussians
         hooks = [hooks[i][:, ctx] for i in self.config.dpt_hooks]
         depth, means = self.centres(hooks, grid, normed[:, ctx], K[:, ctx], c2w[:, ctx])

@@ -11,7 +11,8 @@ One step (NAS3R Sec. 3, DESIGN.md sec. 5):
      Gaussians (targets never influence the context outputs: masked attention);
   3. the context Gaussians are rendered into the targets with the targets' *predicted* cameras;
   4. loss = MSE + gamma LPIPS against the real target images: the only signal. No pose, depth
-     or intrinsics ground truth is used; they are read only by validation;
+     or intrinsics ground truth is used; they are read only by validation. Two optional terms,
+     off by default: an SSIM stand-in for LPIPS, and each context view rendered alone;
   5. AdamW step with the step guards of the authors' code: skip a step whose gradients are
      non-finite or have an element above grad_skip, else clip the gradient norm to grad_clip.
 
@@ -38,6 +39,7 @@ import torch.nn.functional as F
 import data
 import eval as evaluation
 import nas3r
+import render
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -72,6 +74,8 @@ class TrainConfig:
     lpips_weight: float = 0.05       # gamma of MSE + gamma LPIPS (paper 0.05); 0 when no weights
     lpips_dir: str = ""              # folder with VGG16 + LPIPS weights ("" : torch hub cache)
     ssim_weight: float = 0.0         # weight of (1 - SSIM), a stand-in where LPIPS is absent
+    per_context_weight: float = 0.0  # weight of each context view rendered alone into the
+    #                                  targets (per_context_loss); 0: the paper's joint render only
     # bookkeeping
     seed: int = 0                    # model init and data stream
     out_dir: str = "runs/tiny"       # checkpoint, curves, strips
@@ -115,22 +119,25 @@ def _parse_bool(text):
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
-def _parser_for(default):
-    """A string -> value parser with the type of a dataclass field's default."""
+def _parser_for(default, optional=False):
+    """A string -> value parser with the type of a dataclass field's default; optional (an
+    Optional[float] field of NAS3RConfig) also takes "none"."""
+    if optional or default is None:
+        return lambda text: None if text.lower() == "none" else float(text)
     if isinstance(default, bool):
         return _parse_bool
     if isinstance(default, tuple):
         kind = type(default[0]) if default else int
         return lambda text: tuple(kind(x) for x in text.split(","))
-    if default is None:  # Optional[float] fields of NAS3RConfig
-        return lambda text: None if text.lower() == "none" else float(text)
     return type(default)
 
 
 def _add_fields(group, config):
     for f in fields(config):
         default = getattr(config, f.name)
-        group.add_argument(f"--{f.name}", type=_parser_for(default), default=None,
+        optional = "Optional" in str(f.type)
+        group.add_argument(f"--{f.name}", type=_parser_for(default, optional),
+                           default=argparse.SUPPRESS,  # absent unless given: "none" can be given
                            metavar=type(default).__name__.upper(),
                            help=f"(default {default!r})")
 
@@ -146,7 +153,7 @@ def parse_args(argv=None):
     _add_fields(parser.add_argument_group("model (NAS3RConfig)"), nas3r.NAS3RConfig())
     args = vars(parser.parse_args(argv))
     train_cfg, model_overrides = PRESETS[args.pop("preset")]
-    given = {k: v for k, v in args.items() if v is not None}
+    given = args  # only the flags on the command line
     train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in given.items()
                                                   if hasattr(train_cfg, k)})
     if train_cfg.model not in nas3r.PRESETS:
@@ -252,6 +259,32 @@ def photometric_loss(color, target, lpips, cfg):
     return loss, mse
 
 
+def context_renders(out, n_context, image_size):
+    """Each context view's Gaussians alone, rendered into the targets with their predicted
+    cameras -> RenderOutput with a context axis: color (B, Vc, Vt, H, W, 3), alpha (B, Vc, Vt, H, W).
+    The Gaussians are ordered (view, row, col), so view c's are the c-th block of N / Vc."""
+    B, Vc = out.c2w.shape[0], n_context
+    w2c = render.invert_rigid(out.c2w[:, Vc:])  # (B, Vt, 4, 4)
+    K = out.K[:, Vc:].repeat(Vc, 1, 1, 1)  # (Vc B, Vt, 3, 3), context-major like the Gaussians
+    split = lambda x: x.unflatten(1, (Vc, -1)).transpose(0, 1).flatten(0, 1)  # (Vc B, N / Vc, ...)
+    r = render.rasterize(*(split(x) for x in (out.means, out.quats, out.scales, out.opacities,
+                                                   out.sh)), w2c.repeat(Vc, 1, 1, 1), K,
+                         image_size)
+    unfold = lambda x: x.unflatten(0, (Vc, B)).transpose(0, 1)  # (B, Vc, ...)
+    return render.RenderOutput(*(unfold(x) for x in r))
+
+
+def per_context_loss(renders, target):
+    """SfMLearner-style pairwise term: each context's render alone against the target, where it
+    covers it. renders: context_renders' output; target (B, Vt, 3, H, W). The colour is compared
+    with alpha * target (alpha held constant), so uncovered pixels cost nothing and the term is
+    divided by the mean coverage. In the joint render a misplaced context view blends into the
+    others' pixels; here each context pose (and the target's) meets its own image alone."""
+    alpha = renders.alpha.detach()[..., None]  # (B, Vc, Vt, H, W, 1)
+    goal = alpha * target.permute(0, 1, 3, 4, 2)[:, None]  # (B, Vc, Vt, H, W, 3)
+    return ((renders.color - goal) ** 2).mean() / alpha.mean().clamp_min(1e-3)
+
+
 def guard_and_clip(params, cfg):
     """The authors' step guard: (ok, grad norm). Not ok when a gradient is non-finite or an
     element exceeds cfg.grad_skip; the gradients are then dropped. Else clip to cfg.grad_clip."""
@@ -270,8 +303,12 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
     for group in optimizer.param_groups:
         group["lr"] = lr_at(step, cfg)
     # the targets rendered with their predicted cameras (K only reaches a NAS3R-I model)
-    _, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
-    loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
+    out, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
+    targets = batch.images[:, batch.n_context:]  # (B, Vt, 3, H, W)
+    loss, mse = photometric_loss(rendered.color, targets, lpips, cfg)
+    if cfg.per_context_weight:
+        renders = context_renders(out, batch.n_context, tuple(batch.images.shape[-2:]))
+        loss = loss + cfg.per_context_weight * per_context_loss(renders, targets)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     params = [p for p in model.parameters() if p.requires_grad]

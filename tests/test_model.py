@@ -19,7 +19,8 @@ from torch.utils.flop_counter import FlopCounterMode
 import render
 from nas3r import (IDENTITY_FOV, PRESETS, SH_C0, NAS3R, NAS3RConfig, apply_rope, camera_depth,
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
-                   rope_tables, rotation_from_6d)
+                   rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
+                   correlation_summary)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -81,8 +82,9 @@ def pixel_centres(h, w, dtype=torch.float64):
 
 @pytest.mark.parametrize("arch", ["vggt", "croco"])
 @pytest.mark.parametrize("n_context", [1, 2])
-def test_context_outputs_ignore_target_images(arch, n_context):
-    model = make_model(arch)
+@pytest.mark.parametrize("radius", [0, 4])  # 4: the correlation tokens read view 0 too
+def test_context_outputs_ignore_target_images(arch, n_context, radius):
+    model = make_model(arch, correlation_radius=radius)
     x = images(V=4)
     y = x.clone()
     y[:, n_context:] = torch.rand_like(y[:, n_context:])  # new target images
@@ -106,6 +108,38 @@ def test_unmasked_attention_leaks_targets_into_context(arch):
         a, b = model(x, 2), model(y, 2)
     assert (a.depth - b.depth).abs().max() > 1e-4
     assert (a.c2w[:, 1] - b.c2w[:, 1]).abs().max() > 1e-5
+
+
+def test_translation_scale_scales_only_the_translations():
+    """translation_scale k: the same weights give k times the relative translations, the same
+    rotations and intrinsics, and depth unchanged."""
+    x = images(V=3)
+    with torch.no_grad():
+        a = make_model()(x, 2)
+        b = make_model(translation_scale=2.5)(x, 2)
+    assert torch.allclose(b.c2w[..., :3, 3], 2.5 * a.c2w[..., :3, 3], atol=1e-6)
+    assert a.c2w[:, 1:, :3, 3].abs().max() > 1e-3  # the test has teeth: translations are not 0
+    assert torch.allclose(b.c2w[..., :3, :3], a.c2w[..., :3, :3]) and torch.equal(b.K, a.K)
+    assert torch.equal(b.depth, a.depth)
+
+
+def test_correlation_peaks_at_the_shift_between_the_views():
+    """A view that is view 0 shifted by d (its pixel x shows view 0's x + d) correlates best
+    at d, away from the borders; view 0 with itself at 0. Each patch sees its own shift."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.nn.functional.avg_pool2d(torch.rand(1, 3, 80, 80, generator=g), 3, 1)  # (1, 3, 78, 78)
+    shifts = correlation_shifts(4)  # step 1: every integer shift in [-4, 4]
+    view0 = base[..., 7:7 + 64, 7:7 + 64]
+    for dy, dx in [(2, -3), (-4, 1), (0, 0)]:
+        view1 = base[..., 7 + dy:7 + dy + 64, 7 + dx:7 + dx + 64]
+        cost = correlation_features(torch.stack([view0, view1], 1), 4, 8)  # (1, 2, 64, S)
+        grid = cost[0, 1].view(8, 8, -1)[2:6, 2:6]  # patches well inside the image
+        assert all(shifts[k] == (dy, dx) for k in grid.argmax(-1).flatten().tolist())
+        assert shifts[cost[0, 0].mean(0).argmax()] == (0, 0)
+        # what the camera head reads: each quarter's soft-argmax shift, here d / radius
+        expected = correlation_summary(cost, (8, 8), 4)[0, 1, -8:].view(4, 2) * 4  # (4, 2)
+        assert torch.allclose(expected, torch.tensor([dy, dx]).float().expand(4, 2), atol=0.1)
+    assert len(correlation_shifts(8)) == 81 and correlation_shifts(8)[0] == (-8, -8)
 
 
 # ----------------------------------------------------------------------------- initialisation
@@ -444,6 +478,8 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(near=5.0, far=1.0), "near"), (dict(depth_activation="relu"), "depth_activation"),
     (dict(dec_heads=3), "dec_dim / dec_heads"), (dict(dpt_hooks=(0, 1, 2, 9)), "dpt_hooks"),
     (dict(camera_iterations=0), "camera_iterations"),
+    (dict(correlation_radius=-1), "correlation_radius"),
+    (dict(translation_scale=0.0), "translation_scale"),
 ])
 def test_bad_config_raises_a_clear_value_error(changes, match):
     with pytest.raises(ValueError, match=match):

@@ -16,6 +16,7 @@ import torch
 import data
 import eval as evaluation
 import nas3r
+import render
 import train
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -145,6 +146,16 @@ def test_bad_flags_are_refused(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_flags_override_only_what_is_given():
+    """A flag replaces its field, "none" clears an Optional one, and the rest keep the preset's."""
+    cfg, model_cfg = train.parse_args(["--lr", "1e-3", "--dec_layerscale", "none",
+                                       "--enc_layerscale", "0.5", "--dpt_hooks", "0,1,1,1"])
+    assert cfg.lr == 1e-3 and cfg.batch_size == train.TrainConfig().batch_size
+    assert model_cfg.dec_layerscale is None and model_cfg.enc_layerscale == 0.5
+    assert model_cfg.dpt_hooks == (0, 1, 1, 1)
+    assert train.parse_args([])[1] == nas3r.PRESETS["tiny"]
+
+
 @pytest.mark.parametrize("preset", sorted(train.PRESETS))
 def test_every_preset_builds_its_config(preset):
     cfg, model_cfg = train.parse_args(["--preset", preset])
@@ -198,3 +209,45 @@ def test_max_minutes_stops_with_a_checkpoint(tmp_path):
                         "--ckpt_every", "100"])
     assert torch.load(tmp_path / "ckpt.pt", weights_only=True)["step"] == 1
     assert (tmp_path / "curves.png").stat().st_size > 0 and (tmp_path / "strip.png").is_file()
+
+
+def test_per_context_renders_match_rendering_each_view_alone():
+    """context_renders equals rasterize on each context view's block of Gaussians, and the
+    per-context term is zero exactly where a render is alpha * target, positive otherwise."""
+    torch.manual_seed(0)
+    _, model_cfg = micro_run(Path("unused"))
+    model = nas3r.NAS3R(model_cfg)
+    images = torch.rand(2, 4, 3, 32, 32)  # 2 context + 2 target views
+    out = model(images, n_context=2)
+    renders = train.context_renders(out, 2, (32, 32))
+    assert renders.color.shape == (2, 2, 2, 32, 32, 3)
+    n = out.means.shape[1] // 2
+    for b in range(2):
+        for c in range(2):
+            part = slice(c * n, (c + 1) * n)
+            ref = render.rasterize(out.means[b:b + 1, part], out.quats[b:b + 1, part],
+                                   out.scales[b:b + 1, part], out.opacities[b:b + 1, part],
+                                   out.sh[b:b + 1, part], render.invert_rigid(out.c2w[b:b + 1, 2:]),
+                                   out.K[b:b + 1, 2:], (32, 32))
+            assert torch.allclose(renders.color[b, c], ref.color[0], atol=1e-6)
+            assert torch.allclose(renders.alpha[b, c], ref.alpha[0], atol=1e-6)
+    target = images[:, 2:]
+    assert train.per_context_loss(renders, target) > 0
+    alpha = renders.alpha.detach()
+    exact = render.RenderOutput(alpha[..., None] * target.permute(0, 1, 3, 4, 2)[:, None],
+                                renders.depth, alpha)
+    assert train.per_context_loss(exact, target) == 0
+    # the switch: train_step adds weight * the term to the plain loss of the same batch
+    cfg, _ = micro_run(Path("unused"))
+    scene = data.ProceduralDataset("train", kind="room", image_size=(32, 32)).scene(0, [0, 6, 3])
+    batch = data.make_batch([scene], n_context=2)
+    losses = []
+    for weight in (0.0, 0.5):
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        step_cfg = dataclasses.replace(cfg, per_context_weight=weight)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    out = model(batch.images, n_context=2)
+    term = train.per_context_loss(train.context_renders(out, 2, (32, 32)), batch.images[:, 2:])
+    assert losses[1] - losses[0] == pytest.approx(0.5 * term.item(), rel=1e-4)
