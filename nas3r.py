@@ -121,10 +121,10 @@ class NAS3RConfig:
     pixel_colour: bool = True        # add the input pixel's colour to the predicted SH DC term
     mask_attention: bool = True      # False: targets leak into the context outputs (ablation)
     known_intrinsics: bool = False   # NAS3R-I: given intrinsics enter the decoder as a token
-    translation_scale: float = 1.0   # multiplies the camera head's translations: with it the
-    #                                  zero-initialised translations reach the depth range's scale
-    #                                  sooner, so depth need not shrink to the near bound to match
-    #                                  them (a measure for the tiny scale); 1: the paper
+    translation_scale: float = 1.0   # multiplies the camera head's translations, so that the
+    #                                  zero-initialised ones reach the depth range's scale sooner
+    #                                  (tried at the tiny scale: 5 did not stop depth collapsing
+    #                                  onto the near bound; README); 1: the paper
     correlation_radius: int = 0      # > 0: a parameter-free cost volume against view 0 (shifts
     #                                  up to this many pixels) enters the patch tokens and, pooled
     #                                  over 2 x 2 image quarters, the camera head: a measure for
@@ -176,7 +176,7 @@ PRESETS = {
     # Depth in [0.5, 10] (the prototype's): the procedural scenes are a few units across, and
     # starting at their scale spares the camera head growing its translations 10x from zero.
     # One measure beyond the paper, the cost volume of correlation_features (radius 8 px): at
-    # this scale the camera tokens alone learnt no pose in 600 steps even with the true poses
+    # this scale the camera tokens alone learnt no pose in 500 steps even with the true poses
     # as supervision (README, "What the tiny scale needs"); --correlation_radius 0 is the plain
     # model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8),
@@ -642,7 +642,10 @@ class CameraTrunkHead(nn.Module):
         self.embed_pose = nn.Linear(self.n_out, dim)
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * dim))
         self.adaln_norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.trunk = nn.ModuleList(Block(dim, c.camera_heads, c.mlp_ratio, layerscale=c.dec_layerscale)
+        # LayerScale as the decoder's (VGGT: 0.01 in both), so --dec_layerscale none removes it
+        # everywhere in the vggt path
+        self.trunk = nn.ModuleList(Block(dim, c.camera_heads, c.mlp_ratio,
+                                         layerscale=c.dec_layerscale)
                                    for _ in range(c.camera_depth))
         self.trunk_norm = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, c.dec_dim, self.n_out)
@@ -821,10 +824,11 @@ def correlation_features(images, radius, patch_size, window=5):
 
     Each view's grey image g_v is normalised locally (mean and standard deviation over a
     window x window box), and for every shift d of correlation_shifts(radius) the product
-    g_v(x) g_0(x + d) is averaged over each patch: near 1 where the patch reappears in view 0
-    shifted by d. Parameter-free and computed without gradient (the images carry none).
-    Views other than 0 read only their own image and view 0's, so no target reaches a context
-    view. images (B, V, 3, H, W) -> (B, V, P, S), P = (H / p)(W / p) patches, S shifts.
+    g_v(x) g_0(x + d) is averaged over each patch: largest at the shift d by which the patch
+    reappears in view 0 (measured peaks: 0.23 on a procedural room pair, 0.36 on smoothed
+    noise). Parameter-free and computed without gradient (the images carry none). Views other than 0 read only their own image and
+    view 0's, so no target reaches a context view. images (B, V, 3, H, W), raw or ImageNet-
+    normalised (the model passes the latter) -> (B, V, P, S), P = (H / p)(W / p), S shifts.
     """
     B, V, _, H, W = images.shape
     grey = images.mean(2)  # (B, V, H, W)
@@ -940,8 +944,9 @@ class NAS3R(nn.Module):
 
     def tokens(self, normed, n_context, K_token):
         """Encoder and decoder: normed (B, V, 3, H, W) -> hooks {depth: (B, V, P, C)},
-        camera features (B, V, C') in the input's dtype, the patch grid, and the cost volume
-        pooled over image quarters (B, V, 4 S) with correlation_radius (else None)."""
+        camera features (B, V, C') in the input's dtype, the patch grid, and with
+        correlation_radius the camera head's summary of the cost volume (B, V, 4 S + 8), else
+        None (correlation_summary)."""
         B, V, _, H, W = normed.shape
         grid = (H // self.config.patch_size, W // self.config.patch_size)
         with self.autocast(normed):
@@ -959,7 +964,7 @@ class NAS3R(nn.Module):
 
     def cameras(self, camera_tokens, n_context, image_size, intrinsics, quarters=None):
         """Camera head -> c2w (B, V, 4, 4) relative to view 0 and K (B, V, 3, 3); quarters
-        (B, V, 4 S) the pooled cost volume, or None."""
+        (B, V, 4 S + 8) the cost volume's summary (correlation_summary), or None."""
         mask = n_context if self.config.mask_attention else None
         extra = None if quarters is None else self.correlation_camera(quarters.to(camera_tokens))
         R, t, fov = self.decode_pose(self.camera_head(camera_tokens, mask, extra))

@@ -261,8 +261,9 @@ def photometric_loss(color, target, lpips, cfg):
 
 def context_renders(out, n_context, image_size):
     """Each context view's Gaussians alone, rendered into the targets with their predicted
-    cameras -> RenderOutput with a context axis: color (B, Vc, Vt, H, W, 3), alpha (B, Vc, Vt, H, W).
-    The Gaussians are ordered (view, row, col), so view c's are the c-th block of N / Vc."""
+    cameras -> RenderOutput with a context axis: color (B, Vc, Vt, H, W, 3), depth and alpha
+    (B, Vc, Vt, H, W). The Gaussians are ordered (view, row, col), so view c's are the c-th
+    block of N / Vc; the Vc renders run as one batch of Vc B scenes."""
     B, Vc = out.c2w.shape[0], n_context
     w2c = render.invert_rigid(out.c2w[:, Vc:])  # (B, Vt, 4, 4)
     K = out.K[:, Vc:].repeat(Vc, 1, 1, 1)  # (Vc B, Vt, 3, 3), context-major like the Gaussians

@@ -127,7 +127,8 @@ def test_correlation_peaks_at_the_shift_between_the_views():
     """A view that is view 0 shifted by d (its pixel x shows view 0's x + d) correlates best
     at d, away from the borders; view 0 with itself at 0. Each patch sees its own shift."""
     g = torch.Generator().manual_seed(0)
-    base = torch.nn.functional.avg_pool2d(torch.rand(1, 3, 80, 80, generator=g), 3, 1)  # (1, 3, 78, 78)
+    base = torch.nn.functional.avg_pool2d(torch.rand(1, 3, 80, 80, generator=g), 3, 1)
+    # base (1, 3, 78, 78): smoothed noise, so the correlation has one clear peak
     shifts = correlation_shifts(4)  # step 1: every integer shift in [-4, 4]
     view0 = base[..., 7:7 + 64, 7:7 + 64]
     for dy, dx in [(2, -3), (-4, 1), (0, 0)]:
@@ -140,6 +141,27 @@ def test_correlation_peaks_at_the_shift_between_the_views():
         expected = correlation_summary(cost, (8, 8), 4)[0, 1, -8:].view(4, 2) * 4  # (4, 2)
         assert torch.allclose(expected, torch.tensor([dy, dx]).float().expand(4, 2), atol=0.1)
     assert len(correlation_shifts(8)) == 81 and correlation_shifts(8)[0] == (-8, -8)
+
+
+@pytest.mark.parametrize("arch", ["vggt", "croco"])
+def test_cost_volume_reaches_the_patch_tokens_and_the_camera_head(arch):
+    """With correlation_radius, zeroing either of its two input layers changes the output it
+    feeds: the cameras through the camera head's summary, depth through the patch tokens."""
+    x = images(V=3)
+    model = make_model(arch, correlation_radius=4)
+    with torch.no_grad():
+        ref = model(x, 2)
+        for layer in model.correlation_camera.modules():
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.zero_()
+                layer.bias.zero_()
+        no_camera = model(x, 2)
+        model.correlation_embed.weight.zero_()
+        model.correlation_embed.bias.zero_()
+        no_tokens = model(x, 2)
+    assert (ref.c2w[:, 1:] - no_camera.c2w[:, 1:]).abs().max() > 1e-4
+    assert torch.equal(ref.depth, no_camera.depth)  # the camera summary reaches only cameras
+    assert (no_camera.depth - no_tokens.depth).abs().max() > 1e-6
 
 
 # ----------------------------------------------------------------------------- initialisation
