@@ -825,8 +825,8 @@ def correlation_features(images, radius, patch_size, window=5):
     Each view's grey image g_v is normalised locally (mean and standard deviation over a
     window x window box), and for every shift d of correlation_shifts(radius) the product
     g_v(x) g_0(x + d) is averaged over each patch: largest at the shift d by which the patch
-    reappears in view 0 (measured peaks: 0.23 on a procedural room pair, 0.36 on smoothed
-    noise). Parameter-free and computed without gradient (the images carry none). Views other than 0 read only their own image and
+    reappears in view 0 (measured peaks of the quarter means: 0.23 on a procedural room pair,
+    0.36 on smoothed noise). Parameter-free and computed without gradient (the images carry none). Views other than 0 read only their own image and
     view 0's, so no target reaches a context view. images (B, V, 3, H, W), raw or ImageNet-
     normalised (the model passes the latter) -> (B, V, P, S), P = (H / p)(W / p), S shifts.
     """
