@@ -44,7 +44,10 @@ Measures for the tiny scale, off in the paper's presets: correlation_radius > 0 
 parameter-free cost volume of each view against view 0 (correlation_features) to the patch tokens
 and, summarised per image quarter (correlation_summary), to the camera head's input; the tiny
 preset uses it because without it the tiny camera tokens learnt no pose at all in our runs (README).
-translation_scale multiplies the predicted translations.
+correlation_symmetric compares view 0 with view 1 instead of itself, so view 0's tokens see
+parallax too. context_baseline > 0 fixes the scene's free scale by the context cameras' mean
+distance from view 0 (normalise_baseline): without it the tiny model's translations stayed short
+and its depth sat on the sigmoid's near bound. translation_scale multiplies the translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -125,10 +128,17 @@ class NAS3RConfig:
     #                                  zero-initialised ones reach the depth range's scale sooner
     #                                  (tried at the tiny scale: 5 did not stop depth collapsing
     #                                  onto the near bound; README); 1: the paper
+    context_baseline: float = 0.0    # > 0: rescale every camera centre so that the context views'
+    #                                  mean distance from view 0 is this (normalise_baseline): the
+    #                                  scene's free scale is fixed, so translations cannot shrink
+    #                                  with depth onto its bound; 0: off (the paper)
     correlation_radius: int = 0      # > 0: a parameter-free cost volume against view 0 (shifts
     #                                  up to this many pixels) enters the patch tokens and, pooled
     #                                  over 2 x 2 image quarters, the camera head: a measure for
     #                                  the tiny scale (correlation_features); 0: off (the paper)
+    correlation_symmetric: bool = False  # with correlation_radius: view 0's cost volume is taken
+    #                                  against view 1 (when it is a context view) instead of
+    #                                  itself, so view 0's depth tokens see parallax as well
     # compute
     grad_checkpoint: bool = False    # recompute transformer blocks in backward (saves memory)
     bf16: bool = False               # bf16 autocast in encoder and decoder; heads stay fp32
@@ -160,6 +170,8 @@ class NAS3RConfig:
             raise ValueError(f"camera_iterations: expected >= 1, got {self.camera_iterations}")
         if not self.translation_scale > 0:
             raise ValueError(f"translation_scale: expected > 0, got {self.translation_scale}")
+        if self.context_baseline < 0:
+            raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
         if self.correlation_radius < 0:
             raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
         if len(self.dpt_layer_dims) != 4:
@@ -179,7 +191,8 @@ PRESETS = {
     # this scale the camera tokens alone learnt no pose in 500 steps even with the true poses
     # as supervision (README, "What the tiny scale needs"); --correlation_radius 0 is the plain
     # model.
-    "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8),
+    "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
+                        context_baseline=0.5),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -730,6 +743,21 @@ def relative_c2w(R, t):
     return torch.cat([eye, relative], dim=1)
 
 
+def normalise_baseline(c2w, n_context, baseline, eps=0.01):
+    """Rescale the camera centres of c2w (B, V, 4, 4), relative to view 0, by
+    baseline / sqrt(m^2 + eps^2), m the mean distance of context views 1 .. n_context - 1 from view
+    0: the photometric loss cannot tell a scene from its scaled copy (depths and translations
+    together), and this fixes that scale from the context views alone, so the masked attention's
+    invariance to targets still holds. eps keeps the zero-translation start finite: there the
+    centres stay at 0 and grow with gain baseline / eps until m passes eps."""
+    if n_context < 2:
+        raise ValueError(f"context_baseline needs n_context >= 2, got {n_context}")
+    centres = c2w[..., :3, 3]  # (B, V, 3); view 0's is 0
+    m = centres[:, 1:n_context].norm(dim=-1).mean(1)  # (B,)
+    gain = baseline / (m.square() + eps ** 2).sqrt()  # (B,)
+    return rigid(c2w[..., :3, :3], centres * gain[:, None, None])
+
+
 def intrinsics_from_fov(fov, image_size, V):
     """One focal per scene from view 0's fov, measured across the image's larger side:
     fx = fy = max(H, W) / (2 tan(fov / 2)); principal point at the image centre (W / 2, H / 2).
@@ -819,15 +847,18 @@ def correlation_shifts(radius):
     return [(dy, dx) for dy in offsets for dx in offsets]
 
 
-def correlation_features(images, radius, patch_size, window=5):
+def correlation_features(images, radius, patch_size, window=5, view0_partner=0):
     """A cost volume against view 0, as classical flow and pose networks feed their regressors.
 
     Each view's grey image g_v is normalised locally (mean and standard deviation over a
     window x window box), and for every shift d of correlation_shifts(radius) the product
     g_v(x) g_0(x + d) is averaged over each patch: largest at the shift d by which the patch
     reappears in view 0 (measured peaks of the quarter means: 0.23 on a procedural room pair,
-    0.36 on smoothed noise). Parameter-free and computed without gradient (the images carry none). Views other than 0 read only their own image and
-    view 0's, so no target reaches a context view. images (B, V, 3, H, W), raw or ImageNet-
+    0.36 on smoothed noise). Parameter-free and computed without gradient (the images carry
+    none). view0_partner is the view that view 0 itself is compared with: 0 (itself) tells view
+    0 nothing; 1 (another context view, correlation_symmetric) gives view 0's tokens its parallax
+    too. Views other than 0 read only their own image and view 0's, and view 0 reads a context
+    view, so no target reaches a context view. images (B, V, 3, H, W), raw or ImageNet-
     normalised (the model passes the latter) -> (B, V, P, S), P = (H / p)(W / p), S shifts.
     """
     B, V, _, H, W = images.shape
@@ -837,7 +868,8 @@ def correlation_features(images, radius, patch_size, window=5):
     sigma = (box(grey * grey) - mu * mu).clamp_min(0).sqrt()
     g = (grey - mu) / (sigma + 0.02)  # (B, V, H, W); 0.02: flat regions stay near 0
     r = radius
-    ref = F.pad(g[:, :1], (r, r, r, r), mode="replicate")  # (B, 1, H + 2r, W + 2r)
+    partners = [view0_partner] + [0] * (V - 1)  # the view each view is compared with
+    ref = F.pad(g[:, partners], (r, r, r, r), mode="replicate")  # (B, V, H + 2r, W + 2r)
     out = [F.avg_pool2d(g * ref[..., r + dy:r + dy + H, r + dx:r + dx + W], patch_size)
            for dy, dx in correlation_shifts(radius)]  # each (B, V, H / p, W / p)
     return torch.stack(out, -1).flatten(2, 3)  # (B, V, P, S)
@@ -954,8 +986,10 @@ class NAS3R(nn.Module):
             quarters = None
             if self.correlation_embed is not None:
                 with torch.no_grad():
+                    partner = 1 if self.config.correlation_symmetric and n_context >= 2 else 0
                     cost = correlation_features(normed, self.config.correlation_radius,
-                                                self.config.patch_size)  # (B, V, P, S)
+                                                self.config.patch_size,
+                                                view0_partner=partner)  # (B, V, P, S)
                 patches = patches + self.correlation_embed(cost.to(patches.dtype))
                 quarters = correlation_summary(cost, grid, self.config.correlation_radius)
             hooks, camera = self.decoder(patches, grid, n_context, K_token)
@@ -971,7 +1005,10 @@ class NAS3R(nn.Module):
         t = t * self.config.translation_scale
         if intrinsics is None:  # one focal per scene, from view 0's fov (the official code)
             intrinsics = intrinsics_from_fov(fov[:, 0], image_size, t.shape[1])
-        return relative_c2w(R, t), intrinsics
+        c2w = relative_c2w(R, t)  # (B, V, 4, 4)
+        if self.config.context_baseline > 0:
+            c2w = normalise_baseline(c2w, n_context, self.config.context_baseline)
+        return c2w, intrinsics
 
     def centres(self, hooks, grid, images, K, c2w):
         """Context depths (B, Vc, H, W) and Gaussian centres (B, Vc, H, W, 3)."""

@@ -58,7 +58,8 @@ class TrainConfig:
     flip_prob: float = 0.5           # chance of a horizontal mirror per scene
     # optimisation (AdamW and schedule of the authors' code)
     batch_size: int = 4              # scenes per step, per process
-    max_steps: int = 4000            # optimiser steps; also the end of the cosine schedule
+    max_steps: int = 1000            # optimiser steps; also the end of the cosine schedule (tiny:
+    #                                  pose and depth were best early in 4,000; README)
     stop_step: int = 0               # stop early at this step (checkpointed; schedule unchanged)
     max_minutes: float = 30.0        # stop (checkpointed) after this wall time; 0: no limit
     lr: float = 3e-4                 # peak learning rate (paper: 1e-4, MASt3R variant 5e-5)

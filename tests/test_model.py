@@ -20,7 +20,7 @@ import render
 from nas3r import (IDENTITY_FOV, PRESETS, SH_C0, NAS3R, NAS3RConfig, apply_rope, camera_depth,
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
-                   correlation_summary)
+                   correlation_summary, normalise_baseline)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -82,9 +82,10 @@ def pixel_centres(h, w, dtype=torch.float64):
 
 @pytest.mark.parametrize("arch", ["vggt", "croco"])
 @pytest.mark.parametrize("n_context", [1, 2])
-@pytest.mark.parametrize("radius", [0, 4])  # 4: the correlation tokens read view 0 too
-def test_context_outputs_ignore_target_images(arch, n_context, radius):
-    model = make_model(arch, correlation_radius=radius)
+@pytest.mark.parametrize("radius,symmetric", [(0, False), (4, False), (4, True)])
+def test_context_outputs_ignore_target_images(arch, n_context, radius, symmetric):
+    # radius 4: the correlation tokens read view 0 too; symmetric: and view 0 reads view 1
+    model = make_model(arch, correlation_radius=radius, correlation_symmetric=symmetric)
     x = images(V=4)
     y = x.clone()
     y[:, n_context:] = torch.rand_like(y[:, n_context:])  # new target images
@@ -123,6 +124,32 @@ def test_translation_scale_scales_only_the_translations():
     assert torch.equal(b.depth, a.depth)
 
 
+@pytest.mark.parametrize("n_context", [2, 3])
+def test_context_baseline_fixes_the_scale_from_the_context_views(n_context):
+    """context_baseline b: the same weights give each scene's camera centres times one factor,
+    so that the context views' mean distance from view 0 is b (up to eps), with the same
+    rotations, intrinsics and depth; and the targets still cannot reach the context outputs."""
+    x = images(V=4)
+    y = x.clone()
+    y[:, n_context:] = torch.rand_like(y[:, n_context:])
+    with torch.no_grad():
+        a = make_model()(x, n_context)
+        b, b2 = (make_model(context_baseline=0.7)(z, n_context) for z in (x, y))
+    ca, cb = a.c2w[..., :3, 3], b.c2w[..., :3, 3]  # (B, V, 3)
+    m = ca[:, 1:n_context].norm(dim=-1).mean(1)  # (B,)
+    assert m.min() > 0.05  # the test has teeth: the unnormalised baseline is not already 0.7
+    expected = 0.7 / (m.square() + 0.01 ** 2).sqrt()  # eps = 0.01, normalise_baseline's default
+    assert torch.allclose(cb, ca * expected[:, None, None], atol=1e-5)
+    assert torch.allclose(cb[:, 1:n_context].norm(dim=-1).mean(1), torch.full_like(m, 0.7),
+                          atol=1e-2)
+    assert torch.allclose(b.c2w[..., :3, :3], a.c2w[..., :3, :3]) and torch.equal(b.K, a.K)
+    assert torch.equal(b.depth, a.depth)
+    for name, value in context_outputs(b, n_context).items():
+        assert (value - context_outputs(b2, n_context)[name]).abs().max() <= 1e-6, name
+    with pytest.raises(ValueError, match="n_context >= 2"):
+        normalise_baseline(b.c2w, 1, 0.7)
+
+
 def test_correlation_peaks_at_the_shift_between_the_views():
     """A view that is view 0 shifted by d (its pixel x shows view 0's x + d) correlates best
     at d, away from the borders; view 0 with itself at 0. Each patch sees its own shift."""
@@ -137,6 +164,10 @@ def test_correlation_peaks_at_the_shift_between_the_views():
         grid = cost[0, 1].view(8, 8, -1)[2:6, 2:6]  # patches well inside the image
         assert all(shifts[k] == (dy, dx) for k in grid.argmax(-1).flatten().tolist())
         assert shifts[cost[0, 0].mean(0).argmax()] == (0, 0)
+        # view 0 against view 1 instead (correlation_symmetric): the opposite shift
+        cost = correlation_features(torch.stack([view0, view1], 1), 4, 8, view0_partner=1)
+        grid = cost[0, 0].view(8, 8, -1)[2:6, 2:6]
+        assert all(shifts[k] == (-dy, -dx) for k in grid.argmax(-1).flatten().tolist())
         # what the camera head reads: each quarter's soft-argmax shift, here d / radius
         expected = correlation_summary(cost, (8, 8), 4)[0, 1, -8:].view(4, 2) * 4  # (4, 2)
         assert torch.allclose(expected, torch.tensor([dy, dx]).float().expand(4, 2), atol=0.1)
@@ -502,6 +533,7 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(camera_iterations=0), "camera_iterations"),
     (dict(correlation_radius=-1), "correlation_radius"),
     (dict(translation_scale=0.0), "translation_scale"),
+    (dict(context_baseline=-1.0), "context_baseline"),
 ])
 def test_bad_config_raises_a_clear_value_error(changes, match):
     with pytest.raises(ValueError, match=match):

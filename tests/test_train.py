@@ -241,13 +241,14 @@ def test_per_context_renders_match_rendering_each_view_alone():
     cfg, _ = micro_run(Path("unused"))
     scene = data.ProceduralDataset("train", kind="room", image_size=(32, 32)).scene(0, [0, 6, 3])
     batch = data.make_batch([scene], n_context=2)
+    torch.manual_seed(1)
+    out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)  # the weights before any step
+    term = train.per_context_loss(train.context_renders(out, 2, (32, 32)), batch.images[:, 2:])
     losses = []
     for weight in (0.0, 0.5):
         torch.manual_seed(1)
         model = nas3r.NAS3R(model_cfg)
         step_cfg = dataclasses.replace(cfg, per_context_weight=weight)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)  # train_step sets the schedule's lr
         losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
-    out = model(batch.images, n_context=2)
-    term = train.per_context_loss(train.context_renders(out, 2, (32, 32)), batch.images[:, 2:])
     assert losses[1] - losses[0] == pytest.approx(0.5 * term.item(), rel=1e-4)
