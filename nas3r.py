@@ -187,10 +187,11 @@ PRESETS = {
     # three 64 px views cannot pin down view-dependent colour, it would only be one more escape.
     # Depth in [0.5, 10] (the prototype's): the procedural scenes are a few units across, and
     # starting at their scale spares the camera head growing its translations 10x from zero.
-    # One measure beyond the paper, the cost volume of correlation_features (radius 8 px): at
-    # this scale the camera tokens alone learnt no pose in 500 steps even with the true poses
-    # as supervision (README, "What the tiny scale needs"); --correlation_radius 0 is the plain
-    # model.
+    # Measures beyond the paper: the cost volume of correlation_features (radius 8 px, view 0
+    # against view 1): at this scale the camera tokens alone learnt no pose in 500 steps even
+    # with the true poses as supervision; and a fixed context baseline, without which depth
+    # collapsed onto its near bound (README, "What the tiny scale needs").
+    # --correlation_radius 0 --context_baseline 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
                         context_baseline=0.5),
     # a GPU in hours, or a patient CPU, at 128 x 128
