@@ -191,8 +191,8 @@ def bench_training_render(args):
 
 def bench_model(args):
     """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
-    its cost volume, and the full-scale presets' parameters and 2-view GMac beside the paper's
-    Tab. "Inference efficiency"."""
+    its measures (cost volume, context baseline), and the full-scale presets' parameters and
+    2-view GMac beside the paper's Tab. "Inference efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -200,7 +200,8 @@ def bench_model(args):
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     tiny = nas3r.PRESETS["tiny"]
     variants = {"tiny preset": tiny,  # and the paper's plain model at the same size, beside it
-                "tiny, correlation_radius 0": dataclasses.replace(tiny, correlation_radius=0)}
+                "tiny, plain (no measures)": dataclasses.replace(tiny, correlation_radius=0,
+                                                                 context_baseline=0.0)}
     print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64")
     for name, config in variants.items():
         torch.manual_seed(0)

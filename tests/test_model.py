@@ -165,9 +165,10 @@ def test_correlation_peaks_at_the_shift_between_the_views():
         assert all(shifts[k] == (dy, dx) for k in grid.argmax(-1).flatten().tolist())
         assert shifts[cost[0, 0].mean(0).argmax()] == (0, 0)
         # view 0 against view 1 instead (correlation_symmetric): the opposite shift
-        cost = correlation_features(torch.stack([view0, view1], 1), 4, 8, view0_partner=1)
-        grid = cost[0, 0].view(8, 8, -1)[2:6, 2:6]
+        swapped = correlation_features(torch.stack([view0, view1], 1), 4, 8, view0_partner=1)
+        grid = swapped[0, 0].view(8, 8, -1)[2:6, 2:6]
         assert all(shifts[k] == (-dy, -dx) for k in grid.argmax(-1).flatten().tolist())
+        assert torch.equal(swapped[:, 1], cost[:, 1])  # the other views still read view 0
         # what the camera head reads: each quarter's soft-argmax shift, here d / radius
         expected = correlation_summary(cost, (8, 8), 4)[0, 1, -8:].view(4, 2) * 4  # (4, 2)
         assert torch.allclose(expected, torch.tensor([dy, dx]).float().expand(4, 2), atol=0.1)
@@ -193,6 +194,14 @@ def test_cost_volume_reaches_the_patch_tokens_and_the_camera_head(arch):
     assert (ref.c2w[:, 1:] - no_camera.c2w[:, 1:]).abs().max() > 1e-4
     assert torch.equal(ref.depth, no_camera.depth)  # the camera summary reaches only cameras
     assert (no_camera.depth - no_tokens.depth).abs().max() > 1e-6
+    # correlation_symmetric is wired: the same weights, view 0 now compared with view 1, change
+    # view 0's depth; with one context view there is no view 1 to read, and nothing changes
+    symmetric = make_model(arch, correlation_radius=4, correlation_symmetric=True)
+    with torch.no_grad():
+        plain, sym = make_model(arch, correlation_radius=4)(x, 2), symmetric(x, 2)
+        alone = make_model(arch, correlation_radius=4).reconstruct(x[:, :1])
+    assert (plain.depth[:, 0] - sym.depth[:, 0]).abs().max() > 1e-6
+    assert torch.equal(alone.depth, symmetric.reconstruct(x[:, :1]).depth)
 
 
 # ----------------------------------------------------------------------------- initialisation
