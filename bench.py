@@ -11,8 +11,10 @@ Sections
                    at 64^2, 128^2 and 224^2, one camera, SH degree 3: random Gaussians filling the
                    view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
                    CPU peer benchmark, so the numbers compare).
-  model            the tiny preset's forward + backward at B = 4, V = 3, 64^2, and the parameters
-                   and 2-view GMac of the full-scale presets beside the paper's numbers.
+  model            the tiny preset's forward + backward at B = 4, V = 3, 64^2 (and the plain
+                   model's), its evaluation-mode forward with and without the pose refinement,
+                   and the parameters and 2-view GMac of the full-scale presets beside the
+                   paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
                    N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
                    overlapping, lifted from two context views' depth maps), 64^2, SH degree 0 and 1.
@@ -191,8 +193,9 @@ def bench_training_render(args):
 
 def bench_model(args):
     """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
-    its measures (cost volume, context baseline), and the full-scale presets' parameters and
-    2-view GMac beside the paper's Tab. "Inference efficiency"."""
+    its measures (cost volume, context baseline, pose refinement); its evaluation-mode forward
+    with and without the pose refinement; and the full-scale presets' parameters and 2-view GMac
+    beside the paper's Tab. "Inference efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -200,8 +203,9 @@ def bench_model(args):
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     tiny = nas3r.PRESETS["tiny"]
     variants = {"tiny preset": tiny,  # and the paper's plain model at the same size, beside it
-                "tiny, plain (no measures)": dataclasses.replace(tiny, correlation_radius=0,
-                                                                 context_baseline=0.0)}
+                "tiny, plain (no measures)": dataclasses.replace(
+                    tiny, correlation_radius=0, correlation_symmetric=False, context_baseline=0.0,
+                    pose_refine_steps=0)}
     print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64")
     for name, config in variants.items():
         torch.manual_seed(0)
@@ -221,6 +225,20 @@ def bench_model(args):
         fwd, bwd = statistics.median(forward[1:]), statistics.median(backward[1:])
         print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
               f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
+    # evaluation mode: the pose refinement (pose_refine_steps) runs there only
+    for steps in (tiny.pose_refine_steps, 0):
+        torch.manual_seed(0)
+        model = nas3r.NAS3R(dataclasses.replace(tiny, pose_refine_steps=steps)).to(device).eval()
+        times = []
+        with torch.no_grad():
+            for _ in range((args.reps or 5) + 1):
+                sync()
+                t0 = time.perf_counter()
+                model(images, n_context=2)
+                sync()
+                times.append(time.perf_counter() - t0)
+        print(f"{'tiny, eval mode':28s} pose_refine_steps {steps:2d}: forward "
+              f"{statistics.median(times[1:]) * 1e3:.1f} ms")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
     for name, (p_params, p_gmac) in paper.items():

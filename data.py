@@ -685,21 +685,25 @@ def build_spec(seed, kind, n_frames, cfg):
 
 
 TEST_SEED_OFFSET = 10 ** 9  # train scene i has seed i < 10^9; test scene i has seed 10^9 + i
+VAL_SEED_OFFSET = 2 * 10 ** 9  # validation scene i has seed 2 10^9 + i
+SPLIT_OFFSETS = {"train": 0, "test": TEST_SEED_OFFSET, "val": VAL_SEED_OFFSET}
 
 
 class ProceduralDataset:
     """Procedural scenes, generated on the fly and deterministic per seed.
 
-    split: "train" (10^9 scenes, seeds 0..10^9-1: effectively unbounded) or "test" (n_scenes,
-    default 30, seeds from 10^9 on: disjoint from training). kind: "room", "turntable" or
+    split: "train" (10^9 scenes, seeds 0..10^9-1: effectively unbounded), "test" (n_scenes,
+    default 30, seeds from 10^9 on: disjoint from training) or "val" (n_scenes, default 30,
+    seeds from 2 10^9 on: disjoint from both; what train.py validates on, so that schedules and
+    measures are chosen without looking at the test scenes). kind: "room", "turntable" or
     "mixed" (each scene's kind drawn from its seed). n_frames: an int or an inclusive (lo, hi)
     range drawn per scene. scene(i, frames) ray casts only the requested frames.
     """
 
     def __init__(self, split="train", kind="mixed", image_size=(64, 64), n_frames=(30, 60),
                  n_scenes=None, config=None):
-        if split not in ("train", "test"):
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if split not in SPLIT_OFFSETS:
+            raise ValueError(f"split must be 'train', 'test' or 'val', got {split!r}")
         if kind not in ("room", "turntable", "mixed"):
             raise ValueError(f"kind must be 'room', 'turntable' or 'mixed', got {kind!r}")
         self.n_frames = (n_frames, n_frames) if isinstance(n_frames, int) else tuple(n_frames)
@@ -707,8 +711,8 @@ class ProceduralDataset:
             raise ValueError(f"n_frames must be an int >= 2 or a range (lo, hi), got {n_frames}")
         self.split, self.kind, self.image_size = split, kind, tuple(image_size)
         self.n_scenes = n_scenes or (TEST_SEED_OFFSET if split == "train" else 30)
-        if split == "train" and self.n_scenes > TEST_SEED_OFFSET:
-            raise ValueError(f"n_scenes must be <= {TEST_SEED_OFFSET} for the train split")
+        if self.n_scenes > TEST_SEED_OFFSET:
+            raise ValueError(f"n_scenes must be <= {TEST_SEED_OFFSET}, got {self.n_scenes}")
         self.config = config or ProceduralConfig()
 
     def __len__(self):
@@ -717,7 +721,7 @@ class ProceduralDataset:
     def seed(self, i):
         if not 0 <= i < self.n_scenes:
             raise IndexError(f"scene index {i} out of range 0..{self.n_scenes - 1}")
-        return i + (TEST_SEED_OFFSET if self.split == "test" else 0)
+        return i + SPLIT_OFFSETS[self.split]
 
     def name(self, i):
         """e.g. "test-000000012"; the scene also depends on kind, n_frames and config."""

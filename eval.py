@@ -915,6 +915,10 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
                         "depth: each map median-scaled to the ground truth"]
     if lpips is None:
         metrics["notes"].append("LPIPS unavailable: no pretrained VGG16 / LPIPS weights")
+    steps = getattr(getattr(model, "config", None), "pose_refine_steps", 0)
+    if steps:
+        metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
+                                f"adjustment in the model (pose_refine_steps; no ground truth)")
     metrics["scenes"] = records
     return metrics
 
@@ -978,9 +982,10 @@ def format_table(summary, title="all scenes"):
 # ----------------------------------------------------------------------------- command line
 
 
-def load_checkpoint(path, device):
-    """Rebuild the model of a train.py checkpoint: NAS3R(NAS3RConfig(**ckpt["model_config"])).
-    Returns (model in eval mode on `device`, the checkpoint dict)."""
+def load_checkpoint(path, device, **changes):
+    """Rebuild the model of a train.py checkpoint: NAS3R(NAS3RConfig(**ckpt["model_config"])),
+    with `changes` to fields that add no weights (e.g. pose_refine_steps=20, inference-time
+    bundle adjustment). Returns (model in eval mode on `device`, the checkpoint dict)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--ckpt: no checkpoint file at {path}")
@@ -988,8 +993,8 @@ def load_checkpoint(path, device):
     missing = [k for k in ("model", "model_config") if k not in ckpt]
     if missing:
         raise ValueError(f"--ckpt {path}: expected a train.py checkpoint, missing keys {missing}")
-    model = nas3r.NAS3R(nas3r.NAS3RConfig(**ckpt["model_config"])).to(device)
-    model.load_state_dict(ckpt["model"])
+    model = nas3r.NAS3R(nas3r.NAS3RConfig(**{**ckpt["model_config"], **changes})).to(device)
+    model.load_state_dict(ckpt["model"])  # strict: a change that adds weights is refused here
     return model.eval(), ckpt
 
 
@@ -1017,10 +1022,14 @@ def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
     return out
 
 
-def procedural_sources(ckpt, image_size, n_scenes=None):
-    """(test, train) ProceduralDatasets of the checkpoint's scene kind (train.py's scene_kind)."""
+def procedural_sources(ckpt, image_size, n_scenes=None, split="test"):
+    """(evaluated, train) ProceduralDatasets of the checkpoint's scene kind (train.py's
+    scene_kind); split "test" (reported) or "val" (what train.py validates on)."""
+    if split not in ("test", "val"):
+        raise ValueError(f"--split: procedural scenes have the splits 'test' and 'val', "
+                         f"got {split!r}")
     kind = (ckpt.get("train_config") or {}).get("scene_kind", "mixed")
-    return (data.ProceduralDataset("test", kind=kind, image_size=image_size, n_scenes=n_scenes),
+    return (data.ProceduralDataset(split, kind=kind, image_size=image_size, n_scenes=n_scenes),
             data.ProceduralDataset("train", kind=kind, image_size=image_size))
 
 
@@ -1049,10 +1058,14 @@ def parse_args(argv=None):
     p.add_argument("--ckpt", required=True, help="checkpoint written by train.py (RUN/ckpt.pt)")
     p.add_argument("--out", help="output folder (default: RUN/eval next to the checkpoint)")
     p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
+    p.add_argument("--pose-refine-steps", type=int,
+                   help="steps of photometric bundle adjustment of the predicted cameras in the "
+                   "forward pass (nas3r.refine_poses); default: the checkpoint's (0: none)")
     g = p.add_argument_group("data")
     g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
                    "instant-ngp, LLFF); default: the checkpoint's training data")
-    g.add_argument("--split", default="test", help="split of a data folder to evaluate")
+    g.add_argument("--split", default="test", help="split of a data folder to evaluate; "
+                   "procedural: 'test' (default) or 'val' (train.py's validation scenes)")
     g.add_argument("--index", help="evaluation index JSON {scene: {context: [..], target: [..]}}; "
                    "default: built with --gaps and --n-targets (data.make_eval_index)")
     g.add_argument("--gaps", type=int, nargs="+", default=[5, 10, 15],
@@ -1080,7 +1093,9 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    model, ckpt = load_checkpoint(args.ckpt, device)
+    changes = {} if args.pose_refine_steps is None else {"pose_refine_steps":
+                                                          args.pose_refine_steps}
+    model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)
     if args.images:
@@ -1091,7 +1106,7 @@ def main(argv=None):
     notes = []
     data_arg = args.data or (ckpt.get("train_config") or {}).get("data", "procedural")
     if data_arg == "procedural":
-        source, train = procedural_sources(ckpt, image_size, args.n_scenes)
+        source, train = procedural_sources(ckpt, image_size, args.n_scenes, args.split)
     else:
         path = Path(data_arg)
         if not path.exists():

@@ -12,8 +12,10 @@ context output may depend on a target image (the targets are what the photometri
          tokens                                                             or CrossDecoder
       -> camera head: each view's world-to-camera pose and field of view;   CameraTrunkHead
          poses relative to view 0 (c2w exactly I), one focal per scene      or CameraMLPHead
+         (eval mode, pose_refine_steps: bundle-adjusted against view 0)     refine_poses
       -> DPT depth head on the context views:                               DPTHead
          depth = near + (far - near) sigmoid(x)
+         (or, with depth_sweep, a soft-argmax over a plane sweep)            plane_sweep_cost
       -> lift every pixel along its ray with the predicted camera:          lift_depth
          the Gaussian centres
       -> DPT Gaussian head (+ a conv branch on the raw image): opacity,     DPTHead,
@@ -47,7 +49,15 @@ preset uses it because without it the tiny camera tokens learnt no pose at all i
 correlation_symmetric compares view 0 with view 1 instead of itself, so view 0's tokens see
 parallax too. context_baseline > 0 fixes the scene's free scale by the context cameras' mean
 distance from view 0 (normalise_baseline): without it the tiny model's translations stayed short
-and its depth sat on the sigmoid's near bound. translation_scale multiplies the translations.
+and its depth sat on the sigmoid's near bound. depth_sweep > 0 replaces the sigmoid depth by a
+soft-argmax over inverse-depth planes of a plane-sweep cost volume between the context views,
+warped with the predicted cameras (plane_sweep_cost, sweep_depth), to which the depth head adds
+per-plane logits: depth then comes from matching, as in MVS networks, and the matching's gradient
+reaches the cameras. pose_refine_steps > 0 refines the predicted cameras in eval mode by
+photometric bundle adjustment against view 0 (refine_poses): normalised gradient descent on the
+plane sweep's matching score (match_cost); the tiny preset takes 40 steps, since its camera head
+alone did not beat the pose prior on new rooms (README). translation_scale multiplies the
+translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -139,6 +149,15 @@ class NAS3RConfig:
     correlation_symmetric: bool = False  # with correlation_radius: view 0's cost volume is taken
     #                                  against view 1 (when it is a context view) instead of
     #                                  itself, so view 0's depth tokens see parallax as well
+    pose_refine_steps: int = 0       # > 0: in eval mode (model.eval()), refine the predicted
+    #                                  cameras by this many steps of photometric bundle
+    #                                  adjustment against view 0 (refine_poses); training renders
+    #                                  with the head's cameras (README); 0: off (the paper)
+    depth_sweep: int = 0             # > 0: depth from a plane sweep of this many inverse-depth
+    #                                  planes in [near, far] between the context views, warped
+    #                                  with the predicted cameras (plane_sweep_cost): depth =
+    #                                  sum_k softmax_k(cost_k / T + x_k) d_k, x the depth head's
+    #                                  D logits; replaces the sigmoid; 0: off (the paper)
     # compute
     grad_checkpoint: bool = False    # recompute transformer blocks in backward (saves memory)
     bf16: bool = False               # bf16 autocast in encoder and decoder; heads stay fp32
@@ -174,6 +193,13 @@ class NAS3RConfig:
             raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
         if self.correlation_radius < 0:
             raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
+        if self.pose_refine_steps < 0:
+            raise ValueError(f"pose_refine_steps: expected >= 0, got {self.pose_refine_steps}")
+        if self.depth_sweep < 0 or self.depth_sweep == 1:
+            raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, got {self.depth_sweep}")
+        if self.depth_sweep and self.centres != "depth":
+            raise ValueError(f"depth_sweep: needs centres='depth' (it sweeps depths along the rays),"
+                             f" got centres={self.centres!r}")
         if len(self.dpt_layer_dims) != 4:
             raise ValueError(f"dpt_layer_dims: expected 4 values, got {self.dpt_layer_dims}")
 
@@ -190,10 +216,12 @@ PRESETS = {
     # Measures beyond the paper: the cost volume of correlation_features (radius 8 px, view 0
     # against view 1): at this scale the camera tokens alone learnt no pose in 500 steps even
     # with the true poses as supervision; and a fixed context baseline, without which depth
-    # collapsed onto its near bound (README, "What the tiny scale needs").
-    # --correlation_radius 0 --context_baseline 0 is the plain model.
+    # collapsed onto its near bound (README, "What the tiny scale needs"); and, at evaluation,
+    # 40 steps of photometric bundle adjustment of the predicted cameras (refine_poses), which the
+    # camera head alone did not learn to replace.
+    # --correlation_radius 0 --context_baseline 0 --pose_refine_steps 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
-                        context_baseline=0.5),
+                        context_baseline=0.5, pose_refine_steps=40),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -848,6 +876,32 @@ def correlation_shifts(radius):
     return [(dy, dx) for dy in offsets for dx in offsets]
 
 
+def box_filter(x, window):
+    """Mean over a window x window box around each pixel, boxes cropped at the border (as
+    avg_pool2d with count_include_pad=False): x (..., H, W). Separable running sums (cumsum), about
+    twice as fast as avg_pool2d on CPU."""
+    r = window // 2
+
+    def box_sum(t, dim):  # sum over [i - r, i + r] along dim (-1 or -2), zeros beyond the border
+        pad = (r + 1, r) if dim == -1 else (0, 0, r + 1, r)
+        c = F.pad(t, pad).cumsum(dim)
+        n = t.shape[dim]
+        return c.narrow(dim, window, n) - c.narrow(dim, 0, n)
+
+    ones = x.new_ones(x.shape[-2:])
+    return box_sum(box_sum(x, -1), -2) / box_sum(box_sum(ones, -1), -2)
+
+
+def local_normalise(images, window=5):
+    """Grey level minus its local mean, over its local standard deviation (window x window box):
+    what both cost volumes correlate, blind to brightness and contrast. 0.02 keeps flat regions
+    near 0. images (B, V, 3, H, W) -> (B, V, H, W)."""
+    grey = images.mean(2)  # (B, V, H, W)
+    mu = box_filter(grey, window)
+    sigma = (box_filter(grey * grey, window) - mu * mu).clamp_min(0).sqrt()
+    return (grey - mu) / (sigma + 0.02)
+
+
 def correlation_features(images, radius, patch_size, window=5, view0_partner=0):
     """A cost volume against view 0, as classical flow and pose networks feed their regressors.
 
@@ -863,11 +917,7 @@ def correlation_features(images, radius, patch_size, window=5, view0_partner=0):
     normalised (the model passes the latter) -> (B, V, P, S), P = (H / p)(W / p), S shifts.
     """
     B, V, _, H, W = images.shape
-    grey = images.mean(2)  # (B, V, H, W)
-    box = lambda x: F.avg_pool2d(x, window, 1, window // 2, count_include_pad=False)
-    mu = box(grey)
-    sigma = (box(grey * grey) - mu * mu).clamp_min(0).sqrt()
-    g = (grey - mu) / (sigma + 0.02)  # (B, V, H, W); 0.02: flat regions stay near 0
+    g = local_normalise(images, window)  # (B, V, H, W)
     r = radius
     partners = [view0_partner] + [0] * (V - 1)  # the view each view is compared with
     ref = F.pad(g[:, partners], (r, r, r, r), mode="replicate")  # (B, V, H + 2r, W + 2r)
@@ -889,6 +939,161 @@ def correlation_summary(cost, grid, radius, temperature=0.02):
     return torch.cat([quarters.flatten(1), expected.flatten(1)], -1).unflatten(0, (B, V))
 
 
+def sweep_planes(near, far, n, like):
+    """n depths from near to far, uniform in inverse depth (as MVS cost volumes): (n,)."""
+    return 1 / torch.linspace(1 / near, 1 / far, n, dtype=like.dtype, device=like.device)
+
+
+def plane_sweep_cost(images, K, c2w, planes, window=5):
+    """A plane-sweep cost volume between views, with the predicted cameras.
+
+    For view v and its partner u (view 1 for view 0, view 0 for the others), every pixel
+    p of v is placed at each depth d_k along its ray, X = d_k K_v^-1 [p + 0.5, 1], moved into u's
+    camera by c2w_u^-1 c2w_v, and projected with K_u; u's locally normalised grey image
+    (local_normalise) is sampled there (bilinear; 0 outside the image or behind u) and multiplied
+    with v's own, and the product is averaged over a window x window box. The cost is largest
+    at the depth where the two views agree: classical MVS (Collins 1996; MVSNet, Yao et al.
+    2018; MVSplat, Chen et al. 2024) with predicted instead of given cameras. It is
+    differentiable in c2w and K through the sampling positions, so with depth_sweep the depth's
+    matching also pulls the context cameras towards poses under which the views agree. Given
+    the context views only (as depth_sweep does), no target reaches a context output. A single
+    view has no partner: cost 0. images (B, Vc, 3, H, W); K (B, Vc, 3, 3) pixels; c2w
+    (B, Vc, 4, 4); planes (D,) depths -> (B, Vc, D, H, W).
+    """
+    B, Vc, _, H, W = images.shape
+    if Vc < 2:
+        return images.new_zeros(B, Vc, len(planes), H, W)
+    return sweep_normalised(local_normalise(images, window), K, c2w, planes, window)
+
+
+def sweep_normalised(g, K, c2w, planes, window=5):
+    """plane_sweep_cost on images already normalised by local_normalise: g (B, Vc, H, W), Vc >= 2
+    -> (B, Vc, D, H, W). Split out so that refine_poses normalises each image once."""
+    B, Vc, H, W = g.shape
+    D = len(planes)
+    partners = [1] + [0] * (Vc - 1)
+    to_partner = invert_rigid(c2w[:, partners]) @ c2w  # (B, Vc, 4, 4): camera v -> camera u
+    rays = lift_depth(torch.ones_like(g), K, torch.eye(4, dtype=g.dtype, device=g.device)
+                      .expand(B, Vc, 4, 4))  # (B, Vc, H, W, 3): K^-1 [p + 0.5, 1]
+    R, t = to_partner[..., :3, :3], to_partner[..., :3, 3]
+    turned = torch.einsum("bvij,bvhwj->bvhwi", R, rays)  # (B, Vc, H, W, 3): R K^-1 [p, 1]
+    # X_u = d_k R K^-1 [p, 1] + t: each pixel at each depth, in camera u (B, Vc, D, H, W, 3)
+    Xu = planes.view(D, 1, 1, 1) * turned[:, :, None] + t[:, :, None, None, None]
+    z = Xu[..., 2]  # (B, Vc, D, H, W)
+    in_front = z > 1e-3
+    z = torch.where(in_front, z, torch.ones_like(z))
+    Ku = K[:, partners][:, :, None, None, None]  # (B, Vc, 1, 1, 1, 3, 3)
+    u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
+    v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
+    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # grid_sample's [-1, 1], corners
+    warped = F.grid_sample(g[:, partners].flatten(0, 1)[:, None],  # (B Vc, 1, H, W)
+                           grid.flatten(0, 1).flatten(1, 2),  # (B Vc, D H, W, 2)
+                           mode="bilinear", padding_mode="zeros", align_corners=False)
+    warped = warped.view(B, Vc, D, H, W) * in_front
+    return box_filter(g[:, :, None] * warped, window)  # (B, Vc, D, H, W)
+
+
+def sweep_depth(cost, logits, planes, temperature=0.02):
+    """Soft-argmax depth over the planes: sum_k softmax_k(cost_k / T + logits_k) d_k, so matching
+    alone decides where the head adds nothing, and depth stays inside [near, far]. cost and
+    logits (B, Vc, D, H, W); planes (D,) -> (B, Vc, H, W)."""
+    weights = (cost / temperature + logits).softmax(2)
+    return (weights * planes.view(-1, 1, 1)).sum(2)
+
+
+def match_cost(cost, temperature=0.02):
+    """Per-view photometric inconsistency of a plane sweep: 1 - T logsumexp_k(cost_k / T), the
+    soft maximum over planes, averaged over pixels. It is small when every pixel finds a depth
+    at which its neighbourhood reappears in the partner view. cost (B, V, D, H, W) -> (B, V)."""
+    return 1 - (temperature * torch.logsumexp(cost / temperature, dim=2)).mean((-2, -1))
+
+
+def downsample_view(images, K, factor):
+    """Average-pool images (B, V, 3, H, W) by an integer factor and scale K (B, V, 3, 3) with
+    them: with pixel centres at + 0.5, continuous pixel coordinates just divide by factor."""
+    if factor == 1:
+        return images, K
+    small = F.avg_pool2d(images.flatten(0, 1), factor).unflatten(0, images.shape[:2])
+    scale = K.new_tensor([1 / factor, 1 / factor, 1.0])[:, None]  # (3, 1): rows of K
+    return small, K * scale
+
+
+def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_planes=16,
+                 rot_step=4.0, move_step=0.3):
+    """Photometric bundle adjustment of the predicted cameras, a few steps inside the forward
+    pass. Every view but view 0 gets a rotation increment w (R <- R q(w), q the unit quaternion
+    [1, w / 2], about exp(w) for small w) and a translation increment, chosen by normalised
+    gradient descent on match_cost of the plane sweep against its partner (view 1 for view 0,
+    view 0 for all others). Step sizes fall geometrically by 8x, from rot_step degrees and
+    move_step times the baseline (or the view's own distance from view 0); the first half of
+    the steps runs at 1/4 resolution (a wider basin), the rest at 1/2. The context views are
+    adjusted by the context views' terms alone and each target by its own term against view 0,
+    so no context camera reads a target image; view 0 stays I, and with baseline > 0 the context
+    centres are renormalised after every step (normalise_baseline, context views only). Each
+    group (the context views of a scene; each target) keeps its best iterate, so refinement
+    never matches worse than its start. No autograd graph is kept: returns the refined c2w
+    (B, V, 4, 4), detached, and the terms (B, V) at the start and at the result (judged at 1/2
+    resolution). NAS3R calls it in eval mode (pose_refine_steps); the README has its measures.
+
+    images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
+    """
+    B, V = c2w.shape[:2]
+    images, K, c2w = images.detach(), K.detach(), c2w.detach()
+    dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True).clamp_min(1e-2)  # (B, V - 1, 1)
+    scale = torch.full_like(dist, baseline) if baseline else dist
+    planes = sweep_planes(near, far, n_planes, images)
+    pyramid = {f: downsample_view(images, K, f) for f in (4, 2)}
+    decay = [0.125 ** (i / max(1, steps - 1)) for i in range(steps)]
+    rot_steps = [math.radians(rot_step) * a for a in decay]
+    move_steps = [move_step * a for a in decay]
+    renormalise = baseline > 0 and n_context >= 2
+
+    def apply(w, t):  # increments (B, V - 1, 3) -> c2w (B, V, 4, 4)
+        q = quat_to_rotmat(torch.cat([torch.ones_like(w[..., :1]), w / 2], -1))
+        c = torch.cat([c2w[:, :1], rigid(c2w[:, 1:, :3, :3] @ q, c2w[:, 1:, :3, 3] + t)], 1)
+        if renormalise:
+            c = torch.cat([normalise_baseline(c[:, :n_context], n_context, baseline),
+                           c[:, n_context:]], 1)
+        return c
+
+    def scores(terms):  # (B, V) -> (B, V): the group cost each view is judged by
+        group = terms[:, :n_context].sum(1, keepdim=True).expand(B, n_context)
+        return torch.cat([group, terms[:, n_context:]], 1)
+
+    pyramid = {f: (local_normalise(x), k) for f, (x, k) in pyramid.items()}  # once per level
+    sweep = lambda f, c: match_cost(sweep_normalised(*pyramid[f], c, planes))  # (B, V)
+    w = torch.zeros(B, V - 1, 3, dtype=c2w.dtype, device=c2w.device)
+    t = torch.zeros_like(w)
+    best = apply(w, t)
+    first = best_terms = sweep(2, best)  # candidates are judged at 1/2 resolution
+    best_score = scores(first)
+
+    def keep_better(c, terms):
+        nonlocal best, best_terms, best_score
+        score = scores(terms)
+        better = score < best_score  # (B, V)
+        best = torch.where(better[..., None, None], c, best)
+        best_terms = torch.where(better, terms, best_terms)
+        best_score = torch.minimum(score, best_score)
+
+    with torch.enable_grad():
+        for i in range(steps):
+            level = 4 if i < steps // 2 else 2
+            w.requires_grad_(True)
+            t.requires_grad_(True)
+            c = apply(w, t)
+            terms = sweep(level, c)  # (B, V)
+            gw, gt = torch.autograd.grad(terms.sum(), [w, t])
+            if level == 2:  # the iterate this step starts from is a candidate too
+                keep_better(c.detach(), terms.detach())
+            unit = lambda g: g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            w = (w - rot_steps[i] * unit(gw)).detach()
+            t = (t - move_steps[i] * scale * unit(gt)).detach()
+    c = apply(w, t)
+    keep_better(c, sweep(2, c))
+    return best, first, best_terms
+
+
 # ----------------------------------------------------------------------------- the model
 
 @dataclass
@@ -903,6 +1108,7 @@ class NAS3ROutput:
     scales: torch.Tensor     # (B, N, 3) standard deviations along the rotated axes, > 0
     opacities: torch.Tensor  # (B, N) in (0, 1)
     sh: torch.Tensor         # (B, N, M, 3) SH coefficients, M = (sh_degree + 1)^2
+    cost: Optional[torch.Tensor] = None  # (B, Vc, D, H, W) the plane sweep (depth_sweep > 0)
 
 
 class NAS3R(nn.Module):
@@ -924,7 +1130,12 @@ class NAS3R(nn.Module):
                    for h in c.dpt_hooks]
         dpt = lambda out, **kw: per_view(lambda: DPTHead(in_dims, c, out, token_norm=not croco,
                                                          **kw))
-        self.depth_head = dpt(1) if c.centres == "depth" else None
+        self.depth_head = dpt(c.depth_sweep or 1) if c.centres == "depth" else None
+        if c.depth_sweep:  # start from matching alone: the head's plane logits are 0
+            for head in (self.depth_head.modules()):
+                if isinstance(head, DPTHead):
+                    nn.init.zeros_(head.out[-1].weight)
+                    nn.init.zeros_(head.out[-1].bias)
         self.point_head = dpt(3) if c.centres == "points" or c.point_head else None
         self.gaussian_head = dpt(8 + 3 * (c.sh_degree + 1) ** 2, image_branch=True)
         self.correlation_embed = self.correlation_camera = None
@@ -997,9 +1208,11 @@ class NAS3R(nn.Module):
         return ({i: t.to(normed.dtype) for i, t in hooks.items()}, camera.to(normed.dtype), grid,
                 quarters)
 
-    def cameras(self, camera_tokens, n_context, image_size, intrinsics, quarters=None):
+    def cameras(self, camera_tokens, n_context, image_size, intrinsics, quarters=None,
+                images=None):
         """Camera head -> c2w (B, V, 4, 4) relative to view 0 and K (B, V, 3, 3); quarters
-        (B, V, 4 S + 8) the cost volume's summary (correlation_summary), or None."""
+        (B, V, 4 S + 8) the cost volume's summary (correlation_summary), or None; images
+        (B, V, 3, H, W) normalised, read by pose_refine_steps."""
         mask = n_context if self.config.mask_attention else None
         extra = None if quarters is None else self.correlation_camera(quarters.to(camera_tokens))
         R, t, fov = self.decode_pose(self.camera_head(camera_tokens, mask, extra))
@@ -1009,24 +1222,34 @@ class NAS3R(nn.Module):
         c2w = relative_c2w(R, t)  # (B, V, 4, 4)
         if self.config.context_baseline > 0:
             c2w = normalise_baseline(c2w, n_context, self.config.context_baseline)
+        c = self.config
+        if c.pose_refine_steps and not self.training and c2w.shape[1] >= 2:
+            c2w = refine_poses(images, intrinsics, c2w, n_context, c.near, c.far,
+                               c.pose_refine_steps, baseline=c.context_baseline)[0]
         return c2w, intrinsics
 
     def centres(self, hooks, grid, images, K, c2w):
-        """Context depths (B, Vc, H, W) and Gaussian centres (B, Vc, H, W, 3)."""
+        """Context depths (B, Vc, H, W), Gaussian centres (B, Vc, H, W, 3) and, with
+        depth_sweep, the plane-sweep cost (B, Vc, D, H, W), else None."""
         c = self.config
+        if c.centres == "depth" and c.depth_sweep:
+            planes = sweep_planes(c.near, c.far, c.depth_sweep, images)  # (D,)
+            cost = plane_sweep_cost(images, K, c2w, planes)  # (B, Vc, D, H, W)
+            depth = sweep_depth(cost, self.depth_head(hooks, grid, images), planes)
+            return depth, lift_depth(depth, K, c2w), cost
         if c.centres == "depth":
             x = self.depth_head(hooks, grid, images)[:, :, 0]  # (B, Vc, H, W)
             if c.depth_activation == "sigmoid":  # bounded: stable from random init (NAS3R)
                 depth = c.near + (c.far - c.near) * torch.sigmoid(x)
             else:  # VGGT's exp; the clamp only keeps it finite
                 depth = torch.exp(x.clamp(max=30.0))
-            return depth, lift_depth(depth, K, c2w)
+            return depth, lift_depth(depth, K, c2w), None
         # Direct regression in view 0's frame (the ablation of local-to-global lifting), with
         # VGGT's inv_log activation sign(x)(e^|x| - 1), offset to start mid-range on the z axis.
         x = self.point_head(hooks, grid, images).movedim(2, -1)  # (B, Vc, H, W, 3)
         points = torch.sign(x) * torch.expm1(x.abs())
         points = points + points.new_tensor([0.0, 0.0, (c.near + c.far) / 2])
-        return camera_depth(points, c2w), points
+        return camera_depth(points, c2w), points, None
 
     def predict(self, images, n_context, intrinsics):
         """The forward pass proper, after input checks (module docstring, step by step)."""
@@ -1038,16 +1261,17 @@ class NAS3R(nn.Module):
         if self.config.known_intrinsics:
             K_token = normalised_intrinsics(intrinsics, (H, W))  # (B, V, 9)
         hooks, camera_tokens, grid, quarters = self.tokens(normed, n_context, K_token)
-        c2w, K = self.cameras(camera_tokens, n_context, (H, W), intrinsics, quarters)
+        c2w, K = self.cameras(camera_tokens, n_context, (H, W), intrinsics, quarters, normed)
         ctx = slice(0, n_context)  # only context views get depth and Gaussians
         hooks = [hooks[i][:, ctx] for i in self.config.dpt_hooks]
-        depth, means = self.centres(hooks, grid, normed[:, ctx], K[:, ctx], c2w[:, ctx])
+        depth, means, cost = self.centres(hooks, grid, normed[:, ctx], K[:, ctx], c2w[:, ctx])
         raw = self.gaussian_head(hooks, grid, normed[:, ctx])  # (B, Vc, C, H, W)
         opacities, scales, quats, sh = gaussian_parameters(raw, depth, K[:, ctx], images[:, ctx],
                                                            self.config)
         flat = lambda x: x.flatten(1, 3)  # (B, Vc, H, W, ...) -> (B, N, ...)
         return NAS3ROutput(c2w=c2w, K=K, depth=depth, means=flat(means), quats=flat(quats),
-                           scales=flat(scales), opacities=flat(opacities), sh=flat(sh))
+                           scales=flat(scales), opacities=flat(opacities), sh=flat(sh),
+                           cost=cost)
 
 
 # ----------------------------------------------------------------------------- size and cost

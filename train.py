@@ -11,8 +11,10 @@ One step (NAS3R Sec. 3, DESIGN.md sec. 5):
      Gaussians (targets never influence the context outputs: masked attention);
   3. the context Gaussians are rendered into the targets with the targets' *predicted* cameras;
   4. loss = MSE + gamma LPIPS against the real target images: the only signal. No pose, depth
-     or intrinsics ground truth is used; they are read only by validation. Two optional terms,
-     off by default: an SSIM stand-in for LPIPS, and each context view rendered alone;
+     or intrinsics ground truth is used; they are read only by validation (procedural runs:
+     the "val" scenes, never the test scenes of eval.py). Three optional terms, off by default:
+     an SSIM stand-in for LPIPS, each context view rendered alone, and the plane sweep's
+     matching score of the context cameras (match_loss);
   5. AdamW step with the step guards of the authors' code: skip a step whose gradients are
      non-finite or have an element above grad_skip, else clip the gradient norm to grad_clip.
 
@@ -77,13 +79,15 @@ class TrainConfig:
     ssim_weight: float = 0.0         # weight of (1 - SSIM), a stand-in where LPIPS is absent
     per_context_weight: float = 0.0  # weight of each context view rendered alone into the
     #                                  targets (per_context_loss); 0: the paper's joint render only
+    match_weight: float = 0.0        # weight of the context views' plane-sweep matching term
+    #                                  (match_loss; needs depth_sweep); 0: off (the paper)
     # bookkeeping
     seed: int = 0                    # model init and data stream
     out_dir: str = "runs/tiny"       # checkpoint, curves, strips
     resume: bool = False             # continue from out_dir/ckpt.pt
     log_every: int = 100             # steps between log lines
     val_every: int = 500             # steps between validations on held-out scenes; 0: never
-    val_scenes: int = 24             # held-out procedural scenes per validation
+    val_scenes: int = 24             # procedural "val" scenes per validation (not the test ones)
     ckpt_every: int = 500            # steps between checkpoints
     device: str = "auto"             # "auto" (cuda, mps, cpu) or a torch device string
     threads: int = 0                 # CPU threads per process; 0: cores / processes
@@ -165,6 +169,9 @@ def parse_args(argv=None):
         model_cfg = dataclasses.replace(nas3r.PRESETS[train_cfg.model], **overrides)
     except ValueError as err:
         parser.error(str(err))
+    if train_cfg.match_weight and not model_cfg.depth_sweep:
+        parser.error(f"--match_weight {train_cfg.match_weight}: needs the plane sweep it "
+                     f"scores, --depth_sweep > 0 (got {model_cfg.depth_sweep})")
     return train_cfg, model_cfg
 
 
@@ -216,11 +223,14 @@ def make_sampler(cfg):
 
 
 def make_datasets(cfg, image_size):
-    """(training source, held-out dataset, evaluation index) for procedural or chunk data."""
+    """(training source, validation dataset, evaluation index) for procedural or chunk data.
+    Procedural runs validate on the "val" split, never on the test scenes that eval.py reports;
+    a chunk folder has no validation split of its own (pixelSplat's layout), so there it is the
+    folder's test split when present."""
     if cfg.data == "procedural":
         train = data.ProceduralDataset("train", kind=cfg.scene_kind, image_size=image_size)
-        test = data.ProceduralDataset("test", kind=cfg.scene_kind, image_size=image_size)
-        return train, test, data.make_eval_index(test)
+        val = data.ProceduralDataset("val", kind=cfg.scene_kind, image_size=image_size)
+        return train, val, data.make_eval_index(val)
     root = Path(cfg.data)
     if not root.is_dir():
         raise FileNotFoundError(f"--data: {root} is not a folder of pixelSplat chunks "
@@ -287,6 +297,15 @@ def per_context_loss(renders, target):
     return ((renders.color - goal) ** 2).mean() / alpha.mean().clamp_min(1e-3)
 
 
+def match_loss(cost):
+    """The context views' photometric consistency under their predicted cameras: nas3r.match_cost
+    (1 - the soft maximum over the sweep's planes of each pixel's cost) averaged over views. It
+    pins the relative pose up to scale, the context pair's share of photometric bundle
+    adjustment, and reaches the cameras through the sweep's sampling positions only (the cost
+    has no weights). cost (B, Vc, D, H, W) -> 0-dim."""
+    return nas3r.match_cost(cost).mean()
+
+
 def guard_and_clip(params, cfg):
     """The authors' step guard: (ok, grad norm). Not ok when a gradient is non-finite or an
     element exceeds cfg.grad_skip; the gradients are then dropped. Else clip to cfg.grad_clip."""
@@ -311,6 +330,8 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
     if cfg.per_context_weight:
         renders = context_renders(out, batch.n_context, tuple(batch.images.shape[-2:]))
         loss = loss + cfg.per_context_weight * per_context_loss(renders, targets)
+    if cfg.match_weight:
+        loss = loss + cfg.match_weight * match_loss(out.cost)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     params = [p for p in model.parameters() if p.requires_grad]
@@ -370,7 +391,7 @@ def save_curves(history, path):
     axes[0].semilogy([h["step"] for h in train], [h["loss"] for h in train])
     axes[0].set(title="training loss", xlabel="step")
     axes[1].plot([h["step"] for h in train], [h["psnr"] for h in train], label="train targets")
-    curves = {1: (("psnr", "held-out", "o-"), ("psnr_baseline", "copy nearest context", "--")),
+    curves = {1: (("psnr", "validation scenes", "o-"), ("psnr_baseline", "copy nearest context", "--")),
               2: (("auc@20", "model AUC@20", "o-"), ("auc@20_baseline", "pose prior AUC@20", "--"),
                   ("rot_err", "median rot. err (deg)", "s-"))}
     for i, rows in curves.items():
@@ -378,7 +399,7 @@ def save_curves(history, path):
             axes[i].plot([h["step"] for h in val], [h["val"][key] for h in val], style, label=label)
         axes[i].legend()
     axes[1].set(title="target PSNR (dB)", xlabel="step")
-    axes[2].set(title="held-out pose", xlabel="step")
+    axes[2].set(title="validation pose", xlabel="step")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
 

@@ -529,6 +529,26 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
     assert ev.read_ply(scene_dir / "gaussians.ply")["means"].shape == (2 * 32 * 32, 3)
 
 
+def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
+    """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
+    that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras; a
+    procedural split other than test / val is refused."""
+    args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
+            "--prior-scenes", "6", "--n-figures", "0"]
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--out", str(tmp_path / "ba")])
+    plain, ba = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("plain", "ba"))
+    assert [r["name"] for r in plain["scenes"]] == ["val-000000000", "val-000000001"]
+    assert not any("bundle adjustment" in n for n in plain["notes"])
+    assert any("4 steps of photometric bundle adjustment" in n for n in ba["notes"])
+    assert all(a["model"]["rot"] != b["model"]["rot"] for a, b in zip(plain["scenes"], ba["scenes"]))
+    assert ba["baseline"] == plain["baseline"]  # the baselines do not depend on the model
+    model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), pose_refine_steps=7)
+    assert model.config.pose_refine_steps == 7
+    with pytest.raises(ValueError, match="--split"):
+        ev.main(args + ["--split", "train", "--out", str(tmp_path / "x")])
+
+
 def test_cli_on_an_exported_instant_ngp_scene(checkpoint, tmp_path, capsys):
     """write_transforms' file read back by data.py's own instant-ngp loader gives the cameras
     again, and the CLI evaluates such a folder (no training split: prior from its scenes)."""

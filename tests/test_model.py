@@ -20,7 +20,8 @@ import render
 from nas3r import (IDENTITY_FOV, PRESETS, SH_C0, NAS3R, NAS3RConfig, apply_rope, camera_depth,
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
-                   correlation_summary, normalise_baseline)
+                   correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
+                   sweep_depth, sweep_planes, refine_poses, match_cost)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -82,10 +83,16 @@ def pixel_centres(h, w, dtype=torch.float64):
 
 @pytest.mark.parametrize("arch", ["vggt", "croco"])
 @pytest.mark.parametrize("n_context", [1, 2])
-@pytest.mark.parametrize("radius,symmetric", [(0, False), (4, False), (4, True)])
-def test_context_outputs_ignore_target_images(arch, n_context, radius, symmetric):
-    # radius 4: the correlation tokens read view 0 too; symmetric: and view 0 reads view 1
-    model = make_model(arch, correlation_radius=radius, correlation_symmetric=symmetric)
+@pytest.mark.parametrize("radius,symmetric,sweep,refine", [
+    (0, False, 0, 0), (4, False, 0, 0), (4, True, 0, 0), (0, False, 6, 0), (4, True, 6, 0),
+    (0, False, 0, 3), (4, True, 6, 3)])
+def test_context_outputs_ignore_target_images(arch, n_context, radius, symmetric, sweep, refine):
+    # radius 4: the correlation tokens read view 0 too; symmetric: and view 0 reads view 1;
+    # sweep: the plane sweep reads the context views with their predicted cameras; refine: the
+    # cameras' bundle adjustment, where the targets are adjusted too
+    model = make_model(arch, correlation_radius=radius, correlation_symmetric=symmetric,
+                       depth_sweep=sweep, pose_refine_steps=refine,
+                       context_baseline=0.5 if refine and n_context > 1 else 0.0).eval()
     x = images(V=4)
     y = x.clone()
     y[:, n_context:] = torch.rand_like(y[:, n_context:])  # new target images
@@ -94,7 +101,14 @@ def test_context_outputs_ignore_target_images(arch, n_context, radius, symmetric
         alone = model.reconstruct(x[:, :n_context])  # no targets at all
     for name, value in context_outputs(a, n_context).items():
         assert (value - context_outputs(b, n_context)[name]).abs().max() <= 1e-6, name
-        assert torch.allclose(value, context_outputs(alone, n_context)[name], atol=1e-5), name
+        # rtol: the sweep's sharp soft-argmax (cost / 0.02) amplifies float32 rounding of the
+        # differently batched pass up to ~1e-5 relative on depths of up to 20. The refinement's
+        # normalised gradient steps amplify it to ~1e-4 in the cameras, and the sweep then to ~1%
+        # in depth: with refine only the cameras are compared (the target check above is exact)
+        if refine and name != "c2w":
+            continue
+        tol = dict(atol=1e-3, rtol=1e-3) if refine else dict(atol=1e-5, rtol=1e-4)
+        assert torch.allclose(value, context_outputs(alone, n_context)[name], **tol), name
     # the test has teeth: the target cameras do follow the target images
     assert (a.c2w[:, n_context:] - b.c2w[:, n_context:]).abs().max() > 1e-4
 
@@ -202,6 +216,165 @@ def test_cost_volume_reaches_the_patch_tokens_and_the_camera_head(arch):
         alone = make_model(arch, correlation_radius=4).reconstruct(x[:, :1])
     assert (plain.depth[:, 0] - sym.depth[:, 0]).abs().max() > 1e-6
     assert torch.equal(alone.depth, symmetric.reconstruct(x[:, :1]).depth)
+
+
+def shifted_pair(h, w, s, seed=0):
+    """Two views of a fronto-parallel texture: view 1 is view 0 moved s pixels to the left, what a
+    camera stepped sideways by b sees of a plane at depth f b / s. (1, 2, 3, h, w)."""
+    g = torch.Generator().manual_seed(seed)
+    tex = torch.nn.functional.avg_pool2d(torch.rand(1, 3, h, w + s + 8, generator=g), 3, 1, 1)
+    return torch.stack([tex[..., :w], tex[..., s:s + w]], 1)
+
+
+def test_plane_sweep_peaks_at_the_depth_of_the_shift():
+    """A sideways step b = 1 and a shift of s = 4 px at focal 32: the plane at f b / s = 8 wins at
+    every pixel away from the borders, in both views (view 0 reads view 1 and view 1 view 0),
+    and the soft-argmax depth is close to it; a single context view has no partner, cost 0."""
+    f, h, w, s = 32.0, 24, 32, 4
+    pair = shifted_pair(h, w, s)
+    K = render.intrinsics(*torch.tensor([f, f, w / 2, h / 2])).expand(1, 2, 3, 3)
+    c2w = torch.eye(4).repeat(1, 2, 1, 1)
+    c2w[0, 1, 0, 3] = 1.0  # view 1's centre at x = 1
+    planes = torch.tensor([2.0, 4.0, 8.0, 16.0, 32.0])
+    cost = plane_sweep_cost(pair, K, c2w, planes)  # (1, 2, 5, h, w)
+    inner = cost[0, :, :, 4:-4, 8:-8]  # away from the borders (and the shifted-out columns)
+    assert (inner.argmax(1) == 2).all()
+    depth = sweep_depth(cost, torch.zeros_like(cost), planes)[0, :, 4:-4, 8:-8]
+    assert (depth - 8).abs().median() < 0.5
+    assert torch.equal(plane_sweep_cost(pair[:, :1], K[:, :1], c2w[:, :1], planes),
+                       torch.zeros(1, 1, 5, h, w))
+    # the planes: uniform in inverse depth from near to far
+    p = sweep_planes(0.5, 10.0, 5, cost)
+    assert torch.allclose(p[[0, -1]], torch.tensor([0.5, 10.0])) and \
+        torch.allclose((1 / p).diff(), (1 / p).diff()[:1].expand(4))
+
+
+def test_box_filter_matches_cropped_average_pooling():
+    x = torch.randn(3, 2, 9, 13, dtype=torch.float64)
+    ref = torch.nn.functional.avg_pool2d(x.flatten(0, 1)[:, None], 5, 1, 2,
+                                         count_include_pad=False).view(x.shape)
+    assert torch.allclose(box_filter(x, 5), ref, atol=1e-12)
+
+
+def test_plane_sweep_gradients_reach_the_cameras():
+    """The cost is differentiable in c2w and K (finite differences, float64): matching in the
+    sweep pulls on the predicted cameras."""
+    pair = shifted_pair(8, 10, 2).double()
+    K = render.intrinsics(*torch.tensor([9.0, 9.0, 5.1, 3.9], dtype=torch.float64))
+    K = K.expand(1, 2, 3, 3).clone()
+    c2w = torch.eye(4, dtype=torch.float64).repeat(1, 2, 1, 1)
+    c2w[0, 1, :3, :3] = render.quat_to_rotmat(torch.tensor([1.0, 0.02, -0.03, 0.01],
+                                                           dtype=torch.float64))
+    c2w[0, 1, :3, 3] = torch.tensor([0.37, 0.05, 0.02], dtype=torch.float64)
+    planes = torch.tensor([1.3, 2.9, 6.1], dtype=torch.float64)
+    f = lambda c, k: plane_sweep_cost(pair, k, c, planes)
+    assert torch.autograd.gradcheck(f, (c2w.requires_grad_(), K.requires_grad_()), atol=1e-6)
+
+
+@pytest.mark.parametrize("arch", ["vggt", "croco"])
+def test_depth_sweep_is_the_soft_argmax_of_the_cost_at_init(arch):
+    """With depth_sweep the depth head starts at zero logits, so the model's depth is exactly the
+    soft-argmax of the plane-sweep cost under its own predicted context cameras (recomputed here
+    from the outputs), inside [near, far]; the head's logits then move it."""
+    model = make_model(arch, depth_sweep=8, near=1.0, far=20.0)
+    x = images(V=3)
+    with torch.no_grad():
+        out = model(x, 2)
+        normed = (x[:, :2] - model.mean) / model.std
+        planes = sweep_planes(1.0, 20.0, 8, x)
+        cost = plane_sweep_cost(normed, out.K[:, :2], out.c2w[:, :2], planes)
+        assert cost.abs().max() > 0.1  # the cameras differ: not a uniform cost
+        assert torch.allclose(out.depth, sweep_depth(cost, torch.zeros_like(cost), planes),
+                              atol=1e-5)
+        assert out.depth.min() >= 1.0 and out.depth.max() <= 20.0
+        for p in model.depth_head.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        assert (model(x, 2).depth - out.depth).abs().max() > 1e-3
+
+
+def room_pair(seed=0, gap=10, size=64):
+    """A procedural room's two views normalised as the model sees them, their K, and the true
+    c2w relative to view 0 with the baseline scaled to 0.5."""
+    import data
+    scene = data.ProceduralDataset("val", kind="room", image_size=(size, size)).scene(seed,
+                                                                                    [0, gap])
+    mean = torch.tensor((0.485, 0.456, 0.406)).view(3, 1, 1)
+    normed = ((scene.images - mean) / torch.tensor((0.229, 0.224, 0.225)).view(3, 1, 1))[None]
+    c2w = (torch.linalg.inv(scene.c2w[:1]) @ scene.c2w)[None]
+    c2w[..., :3, 3] *= 0.5 / c2w[0, 1, :3, 3].norm()
+    c2w[:, 0] = torch.eye(4)  # exactly, as the model's
+    return normed, scene.K[None], c2w
+
+
+def turned(c2w, yaw_deg, direction_deg):
+    """View 1 of c2w turned by yaw_deg about its y axis and its centre turned direction_deg
+    about the world y axis (view 0's)."""
+    q = lambda deg: render.quat_to_rotmat(torch.tensor(
+        [math.cos(math.radians(deg) / 2), 0.0, math.sin(math.radians(deg) / 2), 0.0]))
+    out = c2w.clone()
+    out[:, 1, :3, :3] = out[:, 1, :3, :3] @ q(yaw_deg)
+    out[:, 1, :3, 3] = out[:, 1, :3, 3] @ q(direction_deg).T
+    return out
+
+
+def pose_error_deg(a, b):
+    """Rotation angle between view 1's rotations and angle between its centres (degrees)."""
+    R = a[:, 1, :3, :3].transpose(-1, -2) @ b[:, 1, :3, :3]
+    rot = torch.rad2deg(torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+    cos = torch.nn.functional.cosine_similarity(a[:, 1, :3, 3], b[:, 1, :3, 3], dim=-1)
+    return rot, torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(seed):
+    """Bundle adjustment of a procedural room pair from the truth perturbed by 3 deg of yaw and
+    15 deg of translation direction: both errors shrink, the match terms fall, the baseline stays
+    0.5 and view 0 stays I."""
+    normed, K, truth = room_pair(seed)
+    start = turned(truth, 3.0, 15.0)
+    refined, first, last = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5)
+    rot0, trans0 = pose_error_deg(start, truth)
+    rot1, trans1 = pose_error_deg(refined, truth)
+    assert rot1 < rot0 - 0.5 and trans1 < trans0 - 3, (rot1, trans1)
+    assert last.sum() < first.sum()
+    assert torch.allclose(refined[:, 1, :3, 3].norm(dim=-1), torch.tensor(0.5), atol=1e-4)
+    assert torch.equal(refined[:, 0], torch.eye(4)[None])
+
+
+def test_pose_refinement_never_matches_worse_and_adjusts_groups_apart():
+    """On random images each group (the context views; each target) keeps an iterate at least
+    as good as its start; and the context result does not change when the targets do."""
+    x = images(B=2, V=4, h=32, w=32)
+    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 4, 3, 3)
+    c2w = random_cameras(2, 4, seed=3, dtype=torch.float32)[0]
+    c2w[:, 0] = torch.eye(4)
+    c2w[..., :3, :3] = torch.eye(3)  # near-identity rotations so the views overlap
+    c2w[..., :3, 3] *= 0.2
+    refined, first, last = refine_poses(x, K, c2w, 2, 0.5, 10.0, 6)
+    assert (last[:, :2].sum(1) <= first[:, :2].sum(1) + 1e-6).all()
+    assert (last[:, 2:] <= first[:, 2:] + 1e-6).all()
+    y = x.clone()
+    y[:, 2:] = torch.rand_like(y[:, 2:])
+    other = refine_poses(y, K, c2w, 2, 0.5, 10.0, 6)[0]
+    assert torch.equal(other[:, :2], refined[:, :2])
+    assert (other[:, 2:] - refined[:, 2:]).abs().max() > 0
+
+
+def test_pose_refinement_is_wired_in_eval_mode_only():
+    """pose_refine_steps: in eval mode the model's cameras are refine_poses of the head's
+    cameras (everything else unchanged); in training mode they are the head's."""
+    x = images(V=3)
+    plain = make_model(context_baseline=0.5)
+    model = make_model(context_baseline=0.5, pose_refine_steps=4)
+    with torch.no_grad():
+        head = plain(x, 2)
+        assert torch.equal(model(x, 2).c2w, head.c2w)  # training mode: no refinement
+        out = model.eval()(x, 2)
+        normed = (x - model.mean) / model.std
+        expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5)[0]
+    assert torch.allclose(out.c2w, expected, atol=1e-5)
+    assert (out.c2w - head.c2w).abs().max() > 1e-4  # refinement moved the cameras
+    assert torch.equal(out.K, head.K) and torch.equal(out.opacities, head.opacities)
 
 
 # ----------------------------------------------------------------------------- initialisation
@@ -543,6 +716,8 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(correlation_radius=-1), "correlation_radius"),
     (dict(translation_scale=0.0), "translation_scale"),
     (dict(context_baseline=-1.0), "context_baseline"),
+    (dict(pose_refine_steps=-1), "pose_refine_steps"), (dict(depth_sweep=-2), "depth_sweep"), (dict(depth_sweep=1), "depth_sweep"),
+    (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])
 def test_bad_config_raises_a_clear_value_error(changes, match):
     with pytest.raises(ValueError, match=match):

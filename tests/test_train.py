@@ -5,6 +5,7 @@
 Runs use a micro model at 32 x 32 (MICRO below) so the whole file takes seconds on 2 cores.
 """
 import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -41,6 +42,15 @@ def test_tiny_preset_lowers_the_loss():
     losses = [train.train_step(model, optimizer, batch, None, cfg, s)["loss"]
               for s in range(30)]
     assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_procedural_runs_validate_on_the_val_split():
+    """train.py validates on the "val" scenes, never on the test scenes eval.py reports."""
+    cfg, model_cfg = train.parse_args([])
+    train_set, val, index = train.make_datasets(cfg, (16, 16))
+    assert (train_set.split, val.split) == ("train", "val") and len(index) == len(val)
+    test = data.ProceduralDataset("test", image_size=(16, 16))
+    assert not {val.seed(i) for i in range(len(val))} & {test.seed(i) for i in range(len(test))}
 
 
 def test_nan_gradient_skips_the_step(tmp_path):
@@ -139,6 +149,7 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--preset", "re10k_huge"], "invalid choice"),
     (["--sh_degree", "7"], "sh_degree"),
     (["--model", "gpt2"], "--model"),
+    (["--match_weight", "0.1", "--depth_sweep", "0"], "--depth_sweep"),
 ])
 def test_bad_flags_are_refused(argv, message, capsys):
     with pytest.raises(SystemExit):
@@ -252,3 +263,41 @@ def test_per_context_renders_match_rendering_each_view_alone():
         sgd = torch.optim.SGD(model.parameters(), lr=0.0)  # train_step sets the schedule's lr
         losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
     assert losses[1] - losses[0] == pytest.approx(0.5 * term.item(), rel=1e-4)
+
+
+def test_match_term_is_lowest_at_the_true_pose_and_enters_the_loss():
+    """match_loss on a procedural room's context pair under its true cameras (baseline scaled to
+    0.5) is lower than with view 1 turned 4 degrees about y or its translation direction turned
+    20 degrees, and its gradient reaches the pose; train_step adds weight * the term."""
+    ds = data.ProceduralDataset("val", kind="room", image_size=(32, 32))
+    scene = ds.scene(0, [0, 10])
+    images = ((scene.images - torch.tensor(nas3r.IMAGENET_MEAN).view(3, 1, 1))
+              / torch.tensor(nas3r.IMAGENET_STD).view(3, 1, 1))[None]
+    c2w = (torch.linalg.inv(scene.c2w[:1]) @ scene.c2w)[None]  # (1, 2, 4, 4) relative to view 0
+    c2w[..., :3, 3] *= 0.5 / c2w[0, 1, :3, 3].norm()
+    planes = nas3r.sweep_planes(0.5, 10.0, 16, images)
+    term = lambda c: train.match_loss(nas3r.plane_sweep_cost(images, scene.K[None], c, planes))
+    turn = lambda deg: render.quat_to_rotmat(torch.tensor(
+        [math.cos(math.radians(deg) / 2), 0.0, math.sin(math.radians(deg) / 2), 0.0]))
+    yawed, moved = c2w.clone(), c2w.clone()
+    yawed[0, 1, :3, :3] = yawed[0, 1, :3, :3] @ turn(4)
+    moved[0, 1, :3, 3] = turn(20) @ moved[0, 1, :3, 3]
+    best = term(c2w.requires_grad_())
+    assert best < term(yawed) - 0.01 and best < term(moved) - 0.01
+    best.backward()
+    assert c2w.grad[0, 1].abs().max() > 0
+    # the switch: train_step adds weight * the term to the plain loss of the same batch
+    cfg, model_cfg = micro_run(Path("unused"), "--depth_sweep", "8")
+    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
+                             .scene(0, [0, 6, 3])], n_context=2)
+    torch.manual_seed(1)
+    out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)  # the weights before any step
+    expected = train.match_loss(out.cost)
+    losses = []
+    for weight in (0.0, 0.5):
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        step_cfg = dataclasses.replace(cfg, match_weight=weight)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    assert losses[1] - losses[0] == pytest.approx(0.5 * expected.item(), rel=1e-4)
