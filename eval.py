@@ -5,8 +5,9 @@ The protocol (DESIGN.md sec. 7), for every scene of an evaluation index
 
   1. the model sees the context and target images and predicts every view's camera and the
      context views' depth and 3D Gaussians (nas3r.py);
-  2. the targets are rendered with their *predicted* cameras, without test-time alignment
-     (render.py);
+  2. the targets are rendered with their *predicted* cameras, without test-time alignment to
+     the ground truth (render.py); a model with pose_refine_steps refines its own cameras
+     photometrically first (nas3r.refine_poses, no ground truth; the notes say so);
   3. novel views: PSNR, SSIM (Wang et al. 2004) and LPIPS (Zhang et al. 2018) against the real
      target images, all on images clipped to [0, 1];
   4. pose: the relative pose of the last context view w.r.t. the first, predicted against ground
@@ -30,11 +31,14 @@ standard 3DGS .ply (Kerbl et al. 2023) and the predicted cameras as an instant-n
 transforms.json.
 
     python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
+    python eval.py --ckpt runs/tiny/ckpt.pt --split val           # train.py's validation scenes
+    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-steps 0 # without the refinement
     python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
     python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
 
 The first writes RUN/eval/metrics.json, a table per gap and pictures of 4 scenes; for the tiny
-preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU.
+preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU before the pose
+refinement, whose 40 steps add about 12 s (README).
 
 Shapes and camera conventions (B, V, Vc, Vt, N, M, H, W; OpenCV c2w; K in pixels; wxyz
 quaternions; z-depth) are those written once in render.py's docstring.

@@ -196,10 +196,11 @@ class NAS3RConfig:
         if self.pose_refine_steps < 0:
             raise ValueError(f"pose_refine_steps: expected >= 0, got {self.pose_refine_steps}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
-            raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, got {self.depth_sweep}")
+            raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, "
+                             f"got {self.depth_sweep}")
         if self.depth_sweep and self.centres != "depth":
-            raise ValueError(f"depth_sweep: needs centres='depth' (it sweeps depths along the rays),"
-                             f" got centres={self.centres!r}")
+            raise ValueError(f"depth_sweep: needs centres='depth' (it sweeps depths along the "
+                             f"rays), got centres={self.centres!r}")
         if len(self.dpt_layer_dims) != 4:
             raise ValueError(f"dpt_layer_dims: expected 4 values, got {self.dpt_layer_dims}")
 

@@ -391,7 +391,8 @@ def save_curves(history, path):
     axes[0].semilogy([h["step"] for h in train], [h["loss"] for h in train])
     axes[0].set(title="training loss", xlabel="step")
     axes[1].plot([h["step"] for h in train], [h["psnr"] for h in train], label="train targets")
-    curves = {1: (("psnr", "validation scenes", "o-"), ("psnr_baseline", "copy nearest context", "--")),
+    curves = {1: (("psnr", "validation scenes", "o-"),
+                  ("psnr_baseline", "copy nearest context", "--")),
               2: (("auc@20", "model AUC@20", "o-"), ("auc@20_baseline", "pose prior AUC@20", "--"),
                   ("rot_err", "median rot. err (deg)", "s-"))}
     for i, rows in curves.items():

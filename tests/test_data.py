@@ -171,7 +171,8 @@ def test_procedural_scenes_are_deterministic_and_splits_disjoint():
     assert a.seed(len(a) - 1) < test.seed(0) and len(test) == 30
     assert a.name(0) != test.name(0) and test.find(test.name(7)) == 7
     val = data.ProceduralDataset("val", image_size=(16, 16))
-    assert test.seed(len(test) - 1) < val.seed(0) and len(val) == 30 and val.find("val-000000004") == 4
+    assert test.seed(len(test) - 1) < val.seed(0) and len(val) == 30
+    assert val.find("val-000000004") == 4
     with pytest.raises(KeyError):
         val.find(test.name(4))
     assert not torch.equal(val.scene(0, [0]).images,

@@ -541,7 +541,8 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     assert [r["name"] for r in plain["scenes"]] == ["val-000000000", "val-000000001"]
     assert not any("bundle adjustment" in n for n in plain["notes"])
     assert any("4 steps of photometric bundle adjustment" in n for n in ba["notes"])
-    assert all(a["model"]["rot"] != b["model"]["rot"] for a, b in zip(plain["scenes"], ba["scenes"]))
+    assert all(a["model"]["rot"] != b["model"]["rot"]
+               for a, b in zip(plain["scenes"], ba["scenes"]))
     assert ba["baseline"] == plain["baseline"]  # the baselines do not depend on the model
     model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), pose_refine_steps=7)
     assert model.config.pose_refine_steps == 7

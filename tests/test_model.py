@@ -716,7 +716,8 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(correlation_radius=-1), "correlation_radius"),
     (dict(translation_scale=0.0), "translation_scale"),
     (dict(context_baseline=-1.0), "context_baseline"),
-    (dict(pose_refine_steps=-1), "pose_refine_steps"), (dict(depth_sweep=-2), "depth_sweep"), (dict(depth_sweep=1), "depth_sweep"),
+    (dict(pose_refine_steps=-1), "pose_refine_steps"), (dict(depth_sweep=-2), "depth_sweep"),
+    (dict(depth_sweep=1), "depth_sweep"),
     (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])
 def test_bad_config_raises_a_clear_value_error(changes, match):
