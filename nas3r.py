@@ -83,6 +83,7 @@ from render import focal_from_fov, invert_rigid, quat_to_rotmat
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SH_C0 = 0.28209479177387814  # Y_0^0 = 1 / (2 sqrt(pi)); render.py's colour is SH_C0 * dc + 0.5
+SWEEP_TEMPERATURE = 0.02  # softmax temperature over a plane sweep's costs (sweep_depth, match_cost)
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -994,7 +995,7 @@ def sweep_normalised(g, K, c2w, planes, window=5):
     return box_filter(g[:, :, None] * warped, window)  # (B, Vc, D, H, W)
 
 
-def sweep_depth(cost, logits, planes, temperature=0.02):
+def sweep_depth(cost, logits, planes, temperature=SWEEP_TEMPERATURE):
     """Soft-argmax depth over the planes: sum_k softmax_k(cost_k / T + logits_k) d_k, so matching
     alone decides where the head adds nothing, and depth stays inside [near, far]. cost and
     logits (B, Vc, D, H, W); planes (D,) -> (B, Vc, H, W)."""
@@ -1002,7 +1003,7 @@ def sweep_depth(cost, logits, planes, temperature=0.02):
     return (weights * planes.view(-1, 1, 1)).sum(2)
 
 
-def match_cost(cost, temperature=0.02):
+def match_cost(cost, temperature=SWEEP_TEMPERATURE):
     """Per-view photometric inconsistency of a plane sweep: 1 - T logsumexp_k(cost_k / T), the
     soft maximum over planes, averaged over pixels. It is small when every pixel finds a depth
     at which its neighbourhood reappears in the partner view. cost (B, V, D, H, W) -> (B, V)."""
@@ -1035,6 +1036,9 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     never matches worse than its start. No autograd graph is kept: returns the refined c2w
     (B, V, 4, 4), detached, and the terms (B, V) at the start and at the result (judged at 1/2
     resolution). NAS3R calls it in eval mode (pose_refine_steps); the README has its measures.
+    A direct (photometric) method in the sense of DSO (Engel et al. 2018) and of BA-Net's
+    feature-metric bundle adjustment (Tang and Tan 2019), with the plane sweep's best depth per
+    pixel standing in for the depth those methods optimise jointly.
 
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
@@ -1043,7 +1047,8 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True).clamp_min(1e-2)  # (B, V - 1, 1)
     scale = torch.full_like(dist, baseline) if baseline else dist
     planes = sweep_planes(near, far, n_planes, images)
-    pyramid = {f: downsample_view(images, K, f) for f in (4, 2)}
+    levels = {f: downsample_view(images, K, f) for f in (4, 2)}  # 1/4 and 1/2 resolution
+    pyramid = {f: (local_normalise(x), k) for f, (x, k) in levels.items()}  # normalised once
     decay = [0.125 ** (i / max(1, steps - 1)) for i in range(steps)]
     rot_steps = [math.radians(rot_step) * a for a in decay]
     move_steps = [move_step * a for a in decay]
@@ -1061,7 +1066,6 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
         group = terms[:, :n_context].sum(1, keepdim=True).expand(B, n_context)
         return torch.cat([group, terms[:, n_context:]], 1)
 
-    pyramid = {f: (local_normalise(x), k) for f, (x, k) in pyramid.items()}  # once per level
     sweep = lambda f, c: match_cost(sweep_normalised(*pyramid[f], c, planes))  # (B, V)
     w = torch.zeros(B, V - 1, 3, dtype=c2w.dtype, device=c2w.device)
     t = torch.zeros_like(w)
@@ -1133,7 +1137,7 @@ class NAS3R(nn.Module):
                                                          **kw))
         self.depth_head = dpt(c.depth_sweep or 1) if c.centres == "depth" else None
         if c.depth_sweep:  # start from matching alone: the head's plane logits are 0
-            for head in (self.depth_head.modules()):
+            for head in self.depth_head.modules():
                 if isinstance(head, DPTHead):
                     nn.init.zeros_(head.out[-1].weight)
                     nn.init.zeros_(head.out[-1].bias)
@@ -1214,16 +1218,16 @@ class NAS3R(nn.Module):
         """Camera head -> c2w (B, V, 4, 4) relative to view 0 and K (B, V, 3, 3); quarters
         (B, V, 4 S + 8) the cost volume's summary (correlation_summary), or None; images
         (B, V, 3, H, W) normalised, read by pose_refine_steps."""
-        mask = n_context if self.config.mask_attention else None
+        c = self.config
+        mask = n_context if c.mask_attention else None
         extra = None if quarters is None else self.correlation_camera(quarters.to(camera_tokens))
         R, t, fov = self.decode_pose(self.camera_head(camera_tokens, mask, extra))
-        t = t * self.config.translation_scale
+        t = t * c.translation_scale
         if intrinsics is None:  # one focal per scene, from view 0's fov (the official code)
             intrinsics = intrinsics_from_fov(fov[:, 0], image_size, t.shape[1])
         c2w = relative_c2w(R, t)  # (B, V, 4, 4)
-        if self.config.context_baseline > 0:
-            c2w = normalise_baseline(c2w, n_context, self.config.context_baseline)
-        c = self.config
+        if c.context_baseline > 0:
+            c2w = normalise_baseline(c2w, n_context, c.context_baseline)
         if c.pose_refine_steps and not self.training and c2w.shape[1] >= 2:
             c2w = refine_poses(images, intrinsics, c2w, n_context, c.near, c.far,
                                c.pose_refine_steps, baseline=c.context_baseline)[0]

@@ -17,7 +17,7 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 import render
-from nas3r import (IDENTITY_FOV, PRESETS, SH_C0, NAS3R, NAS3RConfig, apply_rope, camera_depth,
+from nas3r import (IDENTITY_FOV, IMAGENET_MEAN, IMAGENET_STD, PRESETS, SH_C0, NAS3R, NAS3RConfig, apply_rope, camera_depth,
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
                    correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
@@ -298,8 +298,8 @@ def room_pair(seed=0, gap=10, size=64):
     import data
     scene = data.ProceduralDataset("val", kind="room", image_size=(size, size)).scene(seed,
                                                                                     [0, gap])
-    mean = torch.tensor((0.485, 0.456, 0.406)).view(3, 1, 1)
-    normed = ((scene.images - mean) / torch.tensor((0.229, 0.224, 0.225)).view(3, 1, 1))[None]
+    mean, std = (torch.tensor(x).view(3, 1, 1) for x in (IMAGENET_MEAN, IMAGENET_STD))
+    normed = ((scene.images - mean) / std)[None]  # (1, 2, 3, size, size)
     c2w = (torch.linalg.inv(scene.c2w[:1]) @ scene.c2w)[None]
     c2w[..., :3, 3] *= 0.5 / c2w[0, 1, :3, 3].norm()
     c2w[:, 0] = torch.eye(4)  # exactly, as the model's
