@@ -795,22 +795,36 @@ def nearest_context(context, target):
 
 def run_model(model, images, n_context, K=None):
     """Model output and target renders.  images (B, V, 3, H, W); K (B, V, 3, 3) or None.
-    train.py's steps call it too, with the DDP-wrapped model under torchrun.
+    train.py's steps call its two halves (predict, render_targets), with the DDP-wrapped model
+    under torchrun.
 
     The ground-truth K is passed only to a model built with known intrinsics (NAS3R-I); the
     uncalibrated model predicts its own. The targets are rendered from the context Gaussians
     with the targets' *predicted* cameras. Returns (NAS3ROutput, RenderOutput or None when
     there are no targets).
     """
-    config = getattr(model, "module", model).config  # the model, or the model inside DDP
+    out = predict(model, images, n_context, K)
+    if images.shape[1] == n_context:
+        return out, None
+    return out, render_targets(out, n_context, tuple(images.shape[-2:]))
+
+
+def predict(model, images, n_context, K=None):
+    """NAS3ROutput of the model (or the model inside DDP); K reaches a NAS3R-I model only, and
+    with n_context = V every view is a context view (model.reconstruct)."""
+    config = getattr(model, "module", model).config
     K = K if config.known_intrinsics else None
     if images.shape[1] == n_context:
-        return model.reconstruct(images, K), None
-    out = model(images, n_context=n_context, intrinsics=K)
+        return model.reconstruct(images, K)
+    return model(images, n_context=n_context, intrinsics=K)
+
+
+def render_targets(out, n_context, image_size):
+    """The context Gaussians of a NAS3ROutput rendered into its target cameras (views
+    n_context..) -> RenderOutput with color (B, Vt, H, W, 3)."""
     w2c = render.invert_rigid(out.c2w[:, n_context:])  # (B, Vt, 4, 4)
-    rendered = render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
-                                w2c, out.K[:, n_context:], tuple(images.shape[-2:]))
-    return out, rendered
+    return render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
+                            w2c, out.K[:, n_context:], image_size)
 
 
 def batch_item(x, b):

@@ -12,9 +12,12 @@ One step (NAS3R Sec. 3, DESIGN.md sec. 5):
   3. the context Gaussians are rendered into the targets with the targets' *predicted* cameras;
   4. loss = MSE + gamma LPIPS against the real target images: the only signal. No pose, depth
      or intrinsics ground truth is used; they are read only by validation (procedural runs:
-     the "val" scenes, never the test scenes of eval.py). Three optional terms, off by default:
-     an SSIM stand-in for LPIPS, each context view rendered alone, and the plane sweep's
-     matching score of the context cameras (match_loss);
+     the "val" scenes, never the test scenes of eval.py). Optional terms, off by default (the
+     README has their measures): an SSIM stand-in for LPIPS; each context view rendered alone
+     into the targets (per_context_loss) or into the other context views (cross_context_loss);
+     the plane sweep's matching score of the context cameras (match_loss); edge-aware depth
+     smoothness (smoothness_loss); and self-distillation of the camera head towards its own
+     cameras refined by photometric bundle adjustment (distill_loss, distill_render);
   5. AdamW step with the step guards of the authors' code: skip a step whose gradients are
      non-finite or have an element above grad_skip, else clip the gradient norm to grad_clip.
 
@@ -81,6 +84,17 @@ class TrainConfig:
     #                                  targets (per_context_loss); 0: the paper's joint render only
     match_weight: float = 0.0        # weight of the context views' plane-sweep matching term
     #                                  (match_loss; needs depth_sweep); 0: off (the paper)
+    cross_context_weight: float = 0.0  # weight of the context views rendered into each other
+    #                                  (cross_context_loss); 0: off (the paper)
+    smooth_weight: float = 0.0       # weight of the edge-aware smoothness of the context views'
+    #                                  inverse depth (smoothness_loss, Monodepth2: 1e-3); 0: off
+    distill_steps: int = 0           # > 0: refine the head's cameras by this many steps of
+    #                                  nas3r.refine_poses (no gradient) every step and pull the
+    #                                  head towards them (distill_loss); 0: off (the paper)
+    distill_weight: float = 1.0      # weight of distill_loss (with distill_steps)
+    distill_render: bool = False     # with distill_steps: render the targets and lift the
+    #                                  context depth with the refined cameras instead of the
+    #                                  head's (its poses then learn from distill_loss alone)
     # bookkeeping
     seed: int = 0                    # model init and data stream
     out_dir: str = "runs/tiny"       # checkpoint, curves, strips
@@ -169,10 +183,31 @@ def parse_args(argv=None):
         model_cfg = dataclasses.replace(nas3r.PRESETS[train_cfg.model], **overrides)
     except ValueError as err:
         parser.error(str(err))
-    if train_cfg.match_weight and not model_cfg.depth_sweep:
-        parser.error(f"--match_weight {train_cfg.match_weight}: needs the plane sweep it "
-                     f"scores, --depth_sweep > 0 (got {model_cfg.depth_sweep})")
+    try:
+        check_config(train_cfg, model_cfg)
+    except ValueError as err:
+        parser.error(str(err))
     return train_cfg, model_cfg
+
+
+def check_config(cfg, model_cfg):
+    """Raise ValueError on a combination of training and model fields that cannot work."""
+    if cfg.match_weight and not model_cfg.depth_sweep:
+        raise ValueError(f"--match_weight {cfg.match_weight}: needs the plane sweep it scores, "
+                         f"--depth_sweep > 0 (got {model_cfg.depth_sweep})")
+    if cfg.smooth_weight and model_cfg.centres != "depth":
+        raise ValueError(f"--smooth_weight: smooths the inverse depth along each pixel's ray; "
+                         f"needs centres='depth' (got centres={model_cfg.centres!r}, whose "
+                         f"points may lie behind the camera)")
+    if cfg.distill_steps < 0:
+        raise ValueError(f"--distill_steps: expected >= 0, got {cfg.distill_steps}")
+    if cfg.distill_render and not cfg.distill_steps:
+        raise ValueError("--distill_render: renders with the refined cameras, so it needs "
+                         "--distill_steps > 0 (got 0)")
+    if cfg.distill_render and (model_cfg.depth_sweep or model_cfg.centres != "depth"):
+        raise ValueError(f"--distill_render: re-lifts the depth head's depth along the refined "
+                         f"cameras' rays; needs centres='depth' without depth_sweep (got "
+                         f"centres={model_cfg.centres!r}, depth_sweep={model_cfg.depth_sweep})")
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -270,14 +305,16 @@ def photometric_loss(color, target, lpips, cfg):
     return loss, mse
 
 
-def context_renders(out, n_context, image_size):
-    """Each context view's Gaussians alone, rendered into the targets with their predicted
-    cameras -> RenderOutput with a context axis: color (B, Vc, Vt, H, W, 3), depth and alpha
-    (B, Vc, Vt, H, W). The Gaussians are ordered (view, row, col), so view c's are the c-th
-    block of N / Vc; the Vc renders run as one batch of Vc B scenes."""
+def context_renders(out, n_context, image_size, into_context=False):
+    """Each context view's Gaussians alone, rendered with their predicted cameras into the
+    targets, or with into_context into the context views themselves -> RenderOutput with a
+    context axis: color (B, Vc, V', H, W, 3), depth and alpha (B, Vc, V', H, W), V' = Vt (or
+    Vc). The Gaussians are ordered (view, row, col), so view c's are the c-th block of N / Vc;
+    the Vc renders run as one batch of Vc B scenes."""
     B, Vc = out.c2w.shape[0], n_context
-    w2c = render.invert_rigid(out.c2w[:, Vc:])  # (B, Vt, 4, 4)
-    K = out.K[:, Vc:].repeat(Vc, 1, 1, 1)  # (Vc B, Vt, 3, 3), context-major like the Gaussians
+    cams = slice(0, Vc) if into_context else slice(Vc, None)
+    w2c = render.invert_rigid(out.c2w[:, cams])  # (B, V', 4, 4)
+    K = out.K[:, cams].repeat(Vc, 1, 1, 1)  # (Vc B, V', 3, 3), context-major like the Gaussians
     split = lambda x: x.unflatten(1, (Vc, -1)).transpose(0, 1).flatten(0, 1)  # (Vc B, N / Vc, ...)
     r = render.rasterize(*(split(x) for x in (out.means, out.quats, out.scales, out.opacities,
                                                    out.sh)), w2c.repeat(Vc, 1, 1, 1), K,
@@ -286,15 +323,31 @@ def context_renders(out, n_context, image_size):
     return render.RenderOutput(*(unfold(x) for x in r))
 
 
-def per_context_loss(renders, target):
+def per_context_loss(renders, target, pairs=None):
     """SfMLearner-style pairwise term: each context's render alone against the target, where it
-    covers it. renders: context_renders' output; target (B, Vt, 3, H, W). The colour is compared
+    covers it. renders: context_renders' output; target (B, V', 3, H, W). The colour is compared
     with alpha * target (alpha held constant), so uncovered pixels cost nothing and the term is
     divided by the mean coverage. In the joint render a misplaced context view blends into the
-    others' pixels; here each context pose (and the target's) meets its own image alone."""
-    alpha = renders.alpha.detach()[..., None]  # (B, Vc, Vt, H, W, 1)
-    goal = alpha * target.permute(0, 1, 3, 4, 2)[:, None]  # (B, Vc, Vt, H, W, 3)
-    return ((renders.color - goal) ** 2).mean() / alpha.mean().clamp_min(1e-3)
+    others' pixels; here each context pose (and the target's) meets its own image alone.
+    pairs (Vc, V') bool or None (all): the (context, camera) pairs that count."""
+    alpha = renders.alpha.detach()[..., None]  # (B, Vc, V', H, W, 1)
+    goal = alpha * target.permute(0, 1, 3, 4, 2)[:, None]  # (B, Vc, V', H, W, 3)
+    color = renders.color
+    if pairs is not None:  # (B, Vc, V', ...) -> (B, P, ...), the P chosen pairs
+        color, alpha, goal = color[:, pairs], alpha[:, pairs], goal[:, pairs]
+    return ((color - goal) ** 2).mean() / alpha.mean().clamp_min(1e-3)
+
+
+def cross_context_loss(out, images, n_context):
+    """Stereo between the context views: each context view's Gaussians rendered alone into every
+    other context camera, against that view's own image where they cover it (per_context_loss
+    over the pairs c != c'). The context images are inputs, so nothing leaks; the baseline is
+    the widest of the sample, so a depth error moves pixels furthest here. images (B, Vc, 3, H,
+    W) -> 0-dim. Monodepth's left-right reconstruction (Godard et al. 2017), with both the
+    depth and the relative pose predicted."""
+    renders = context_renders(out, n_context, tuple(images.shape[-2:]), into_context=True)
+    pairs = ~torch.eye(n_context, dtype=torch.bool, device=images.device)  # (Vc, Vc)
+    return per_context_loss(renders, images, pairs)
 
 
 def match_loss(cost):
@@ -304,6 +357,46 @@ def match_loss(cost):
     adjustment, and reaches the cameras through the sweep's sampling positions only (the cost
     has no weights). cost (B, Vc, D, H, W) -> 0-dim."""
     return nas3r.match_cost(cost).mean()
+
+
+def smoothness_loss(depth, images):
+    """Monodepth2's edge-aware smoothness (Godard et al. 2019, eq. 3): the gradients of the
+    mean-normalised inverse depth, each weighted by exp(-|image gradient|), so depth may change
+    where the image does. depth (B, Vc, H, W), images (B, Vc, 3, H, W) in [0, 1] -> 0-dim."""
+    disp = 1 / depth
+    disp = disp / disp.mean(dim=(-2, -1), keepdim=True)  # scale-free: the loss cannot shrink it
+    dx = lambda x: (x[..., :, 1:] - x[..., :, :-1]).abs()
+    dy = lambda x: (x[..., 1:, :] - x[..., :-1, :]).abs()
+    edges_x, edges_y = dx(images).mean(2), dy(images).mean(2)  # (B, Vc, H, W - 1), (.., H - 1, W)
+    return (dx(disp) * torch.exp(-edges_x)).mean() + (dy(disp) * torch.exp(-edges_y)).mean()
+
+
+def refined_cameras(model, images, out, n_context, steps):
+    """The head's cameras after `steps` steps of nas3r.refine_poses, as in eval mode but run
+    here in training (no gradient): images (B, V, 3, H, W) in [0, 1] -> c2w (B, V, 4, 4)."""
+    net = unwrap(model)
+    c = net.config
+    normed = (images - net.mean) / net.std
+    return nas3r.refine_poses(normed, out.K, out.c2w, n_context, c.near, c.far, steps,
+                              baseline=c.context_baseline)[0]
+
+
+def distill_loss(c2w, refined):
+    """Self-distillation of the camera head: the squared difference of the [R | t] rows of its
+    c2w (B, V, 4, 4) from the refined cameras (detached), averaged over views 1.. (view 0 is I
+    in both). The head learns to predict the photometric bundle adjustment's result, so the
+    refinement starts nearer its basin next time: the learnt initial guess of BA-Net (Tang and
+    Tan 2019), here taught by the method's own optimiser instead of ground truth."""
+    return ((c2w[:, 1:, :3] - refined[:, 1:, :3].detach()) ** 2).mean()
+
+
+def with_cameras(out, c2w, n_context):
+    """out with the cameras replaced by c2w (B, V, 4, 4) (detached) and the context Gaussians'
+    centres re-lifted from the same depth along the new cameras' rays (nas3r.lift_depth)."""
+    c2w = c2w.detach()
+    ctx = slice(0, n_context)
+    means = nas3r.lift_depth(out.depth, out.K[:, ctx], c2w[:, ctx])  # (B, Vc, H, W, 3)
+    return dataclasses.replace(out, c2w=c2w, means=means.flatten(1, 3))
 
 
 def guard_and_clip(params, cfg):
@@ -324,12 +417,26 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
     for group in optimizer.param_groups:
         group["lr"] = lr_at(step, cfg)
     # the targets rendered with their predicted cameras (K only reaches a NAS3R-I model)
-    out, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
+    out = evaluation.predict(model, batch.images, batch.n_context, batch.K)
+    extra = 0.0
+    if cfg.distill_steps:
+        refined = refined_cameras(model, batch.images, out, batch.n_context, cfg.distill_steps)
+        extra = cfg.distill_weight * distill_loss(out.c2w, refined)
+        if cfg.distill_render:
+            out = with_cameras(out, refined, batch.n_context)
+    rendered = evaluation.render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     targets = batch.images[:, batch.n_context:]  # (B, Vt, 3, H, W)
     loss, mse = photometric_loss(rendered.color, targets, lpips, cfg)
+    loss = loss + extra
+    if cfg.smooth_weight:
+        loss = loss + cfg.smooth_weight * smoothness_loss(out.depth,
+                                                          batch.images[:, :batch.n_context])
     if cfg.per_context_weight:
         renders = context_renders(out, batch.n_context, tuple(batch.images.shape[-2:]))
         loss = loss + cfg.per_context_weight * per_context_loss(renders, targets)
+    if cfg.cross_context_weight:
+        loss = loss + cfg.cross_context_weight * cross_context_loss(
+            out, batch.images[:, :batch.n_context], batch.n_context)
     if cfg.match_weight:
         loss = loss + cfg.match_weight * match_loss(out.cost)
     optimizer.zero_grad(set_to_none=True)

@@ -150,6 +150,10 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--sh_degree", "7"], "sh_degree"),
     (["--model", "gpt2"], "--model"),
     (["--match_weight", "0.1", "--depth_sweep", "0"], "--depth_sweep"),
+    (["--distill_steps", "-1"], "--distill_steps"),
+    (["--smooth_weight", "0.01", "--centres", "points"], "--smooth_weight"),
+    (["--distill_render", "true"], "--distill_steps > 0"),
+    (["--distill_steps", "4", "--distill_render", "true", "--depth_sweep", "8"], "depth_sweep"),
 ])
 def test_bad_flags_are_refused(argv, message, capsys):
     with pytest.raises(SystemExit):
@@ -301,3 +305,171 @@ def test_match_term_is_lowest_at_the_true_pose_and_enters_the_loss():
         sgd = torch.optim.SGD(model.parameters(), lr=0.0)
         losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
     assert losses[1] - losses[0] == pytest.approx(0.5 * expected.item(), rel=1e-4)
+
+
+def distill_setup(*extra):
+    cfg, model_cfg = micro_run(Path("unused"), "--distill_steps", "4", *extra)
+    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
+                             .scene(0, [0, 6, 3])], n_context=2)
+    return cfg, model_cfg, batch
+
+
+def test_distill_loss_is_the_mean_squared_pose_difference():
+    """distill_loss: 0 at the refined cameras, the mean over views 1.. of the squared [R | t]
+    difference otherwise, and no gradient reaches the refined cameras."""
+    c2w = torch.eye(4).repeat(2, 3, 1, 1)
+    refined = c2w.clone()
+    assert train.distill_loss(c2w, refined) == 0
+    refined[0, 2, 0, 3] = 0.3  # one translation entry of one view of one scene
+    refined[1, 1, :3, :3] = render.quat_to_rotmat(torch.tensor([0.0, 0.0, 0.0, 1.0]))  # 180 deg z
+    rotation = ((refined[1, 1, :3, :3] - torch.eye(3)) ** 2).sum()  # 8: two diagonal 1s -> -1
+    expected = (0.3 ** 2 + rotation) / (2 * 2 * 12)
+    refined.requires_grad_()
+    c2w.requires_grad_()
+    loss = train.distill_loss(c2w, refined)
+    assert loss.item() == pytest.approx(expected.item())
+    loss.backward()
+    assert refined.grad is None and c2w.grad.abs().sum() > 0
+
+
+def test_distill_step_adds_the_term_towards_the_refined_cameras():
+    """train_step with distill_steps adds weight * distill_loss(head's c2w, refine_poses of it):
+    the refinement is the eval-mode one (nas3r.refine_poses on the normalised images)."""
+    cfg, model_cfg, batch = distill_setup()
+    torch.manual_seed(1)
+    model = nas3r.NAS3R(model_cfg)
+    out = model(batch.images, n_context=2)  # train mode: the head's cameras, not refined
+    refined = train.refined_cameras(model, batch.images, out, 2, cfg.distill_steps)
+    normed = (batch.images - model.mean) / model.std
+    direct = nas3r.refine_poses(normed, out.K, out.c2w, 2, model_cfg.near, model_cfg.far, 4,
+                                baseline=model_cfg.context_baseline)[0]
+    assert torch.equal(refined, direct)
+    assert (refined - out.c2w).abs().max() > 1e-4  # the refinement moved the cameras
+    expected = train.distill_loss(out.c2w, refined).item()
+    assert expected > 0
+    losses = []
+    for steps, weight in ((0, 1.0), (4, 0.5)):
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        step_cfg = dataclasses.replace(cfg, distill_steps=steps, distill_weight=weight)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    assert losses[1] - losses[0] == pytest.approx(0.5 * expected, rel=1e-4)
+
+
+def test_with_cameras_relifts_the_same_depth():
+    """with_cameras(out, out.c2w) is out again; with other cameras the centres are the depth
+    lifted along the new rays: their camera-frame depth is unchanged."""
+    cfg, model_cfg, batch = distill_setup()
+    torch.manual_seed(1)
+    out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)
+    same = train.with_cameras(out, out.c2w, 2)
+    assert torch.allclose(same.means, out.means, atol=1e-5)
+    moved = out.c2w.clone()
+    moved[:, 1, :3, 3] += torch.tensor([0.2, -0.1, 0.05])
+    other = train.with_cameras(out, moved, 2)
+    assert (other.means - out.means).abs().max() > 0.04
+    depth = nas3r.camera_depth(other.means.unflatten(1, (2, 32, 32)), moved[:, :2])
+    assert torch.allclose(depth, out.depth, atol=1e-4)
+
+
+@pytest.mark.parametrize("distill_render", [False, True])
+def test_distill_render_renders_with_the_refined_cameras(distill_render):
+    """With distill_render train_step renders the targets (and lifts the context depth) with the
+    refined cameras, detached: the photometric loss then reaches the head's intrinsics and the
+    depth but not its poses, which learn from distill_loss alone. Without it, the head's own."""
+    cfg, model_cfg, batch = distill_setup("--distill_weight", "0",
+                                          "--distill_render", str(distill_render))
+    torch.manual_seed(1)
+    model = nas3r.NAS3R(model_cfg)
+    out = model(batch.images, n_context=2)
+    refined = train.refined_cameras(model, batch.images, out, 2, cfg.distill_steps)
+    loss_with = lambda o: train.photometric_loss(evaluation.render_targets(o, 2, (32, 32)).color,
+                                                 batch.images[:, 2:], None, cfg)[0].item()
+    moved = train.with_cameras(out, refined, 2)
+    assert abs(loss_with(moved) - loss_with(out)) > 1e-4  # the two choices are told apart
+    torch.manual_seed(1)
+    model = nas3r.NAS3R(model_cfg)
+    sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+    loss = train.train_step(model, sgd, batch, None, cfg, 0)["loss"]
+    assert loss == pytest.approx(loss_with(moved if distill_render else out), rel=1e-5)
+    # the re-lifted centres depend on the depth and K, not on the head's c2w
+    to_pose, to_depth = torch.autograd.grad(moved.means.sum(), [out.c2w, out.depth],
+                                            allow_unused=True)
+    assert to_pose is None and to_depth.abs().max() > 0
+
+
+def test_smoothness_is_scale_free_and_spared_at_image_edges():
+    """smoothness_loss: 0 for a constant depth; for a depth step of inverse depths 1 and 1/2 over
+    a flat image, the hand value (one jump per row, mean-normalised); the same step where the
+    image has an edge costs exp(-edge) as much; scaling the depth changes nothing."""
+    H, W = 4, 6
+    flat = torch.full((1, 1, 3, H, W), 0.5)
+    assert train.smoothness_loss(torch.full((1, 1, H, W), 2.0), flat) == 0
+    depth = torch.ones(1, 1, H, W)
+    depth[..., 3:] = 2.0  # inverse depth 1 | 0.5, mean 0.75
+    jump = 0.5 / 0.75
+    expected = jump * H / (H * (W - 1))  # one jump per row in x, none in y
+    assert train.smoothness_loss(depth, flat).item() == pytest.approx(expected)
+    assert train.smoothness_loss(3 * depth, flat).item() == pytest.approx(expected)
+    edge = flat.clone()
+    edge[..., 3:] = 0.9  # an image edge where the depth jumps
+    assert train.smoothness_loss(depth, edge).item() == pytest.approx(expected * math.exp(-0.4))
+
+
+def test_smooth_weight_enters_the_loss():
+    cfg, model_cfg = micro_run(Path("unused"))
+    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
+                             .scene(0, [0, 6, 3])], n_context=2)
+    torch.manual_seed(1)
+    out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)
+    term = train.smoothness_loss(out.depth, batch.images[:, :2]).item()
+    assert term > 0
+    losses = []
+    for weight in (0.0, 0.5):
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        step_cfg = dataclasses.replace(cfg, smooth_weight=weight)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    assert losses[1] - losses[0] == pytest.approx(0.5 * term, rel=1e-4)
+
+
+def test_cross_context_term_renders_each_context_view_into_the_other():
+    """cross_context_loss with two context views is, by hand, view 1's Gaussians rasterised
+    alone into camera 0 against image 0 and view 0's into camera 1 against image 1 (where they
+    cover them), never a view against itself; train_step adds weight * the term."""
+    torch.manual_seed(0)
+    cfg, model_cfg = micro_run(Path("unused"))
+    model = nas3r.NAS3R(model_cfg)
+    images = torch.rand(2, 3, 3, 32, 32)  # 2 context + 1 target view
+    out = model(images, n_context=2)
+    n = out.means.shape[1] // 2
+    errors, coverage = [], []
+    for source, camera in ((1, 0), (0, 1)):
+        part = slice(source * n, (source + 1) * n)
+        r = render.rasterize(out.means[:, part], out.quats[:, part], out.scales[:, part],
+                             out.opacities[:, part], out.sh[:, part],
+                             render.invert_rigid(out.c2w[:, camera:camera + 1]),
+                             out.K[:, camera:camera + 1], (32, 32))
+        alpha = r.alpha[..., None]  # (B, 1, H, W, 1)
+        errors.append((r.color - alpha * images[:, camera:camera + 1].permute(0, 1, 3, 4, 2)) ** 2)
+        coverage.append(alpha)
+    expected = torch.cat(errors, 1).mean() / torch.cat(coverage, 1).mean()
+    term = train.cross_context_loss(out, images[:, :2], 2)
+    assert term.item() == pytest.approx(expected.item(), rel=1e-5)
+    swapped = images[:, :2].flip(1)  # each view now scored against the other's image
+    assert abs(train.cross_context_loss(out, swapped, 2).item() - term.item()) > 1e-4
+    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
+                             .scene(0, [0, 6, 3])], n_context=2)
+    torch.manual_seed(1)
+    out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)
+    term = train.cross_context_loss(out, batch.images[:, :2], 2).item()
+    losses = []
+    for weight in (0.0, 0.5):
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
+        step_cfg = dataclasses.replace(cfg, cross_context_weight=weight)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    assert losses[1] - losses[0] == pytest.approx(0.5 * term, rel=1e-4)
