@@ -131,6 +131,9 @@ class NAS3RConfig:
     point_head: bool = False         # also build the point-map head with centres="depth", where
     #                                  nothing reads it (see PRESETS["vggt"])
     scale_activation: str = "relative"  # "relative" to the pixel footprint or "absolute" (world)
+    splat_scale: float = 1.0         # "relative": a Gaussian's scale at a zero head output, in
+    #                                  pixel footprints (depth / focal); smaller splats blend
+    #                                  fewer neighbours, so a depth edge costs less (README)
     sh_degree: int = 0               # spherical-harmonic degree of the colours, 0..4
     pixel_colour: bool = True        # add the input pixel's colour to the predicted SH DC term
     mask_attention: bool = True      # False: targets leak into the context outputs (ablation)
@@ -194,6 +197,8 @@ class NAS3RConfig:
             raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
         if self.correlation_radius < 0:
             raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
+        if not self.splat_scale > 0:
+            raise ValueError(f"splat_scale: expected > 0, got {self.splat_scale}")
         if self.pose_refine_steps < 0:
             raise ValueError(f"pose_refine_steps: expected >= 0, got {self.pose_refine_steps}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
@@ -855,10 +860,11 @@ def gaussian_parameters(raw, depth, K, images, c):
         # pixelSplat-style: a scale of x pixel footprints, footprint = depth / focal. The scene
         # scale is arbitrary in self-supervision (depth and translations can grow together), and
         # a relative scale follows it, so the same render costs the same at any scene scale; an
-        # absolute scale in world units does not. softplus(x + ln(e - 1)) = 1 footprint at x = 0.
+        # absolute scale in world units does not. softplus(x + ln(e - 1)) = 1 at x = 0, so the
+        # head starts at splat_scale footprints.
         focal = (K[..., 0, 0] + K[..., 1, 1])[:, :, None, None] / 2  # (B, Vc, 1, 1)
         footprint = depth.abs().clamp(min=1e-6) / focal  # (B, Vc, H, W)
-        scales = footprint[..., None] * F.softplus(scale + math.log(math.e - 1))
+        scales = c.splat_scale * footprint[..., None] * F.softplus(scale + math.log(math.e - 1))
     else:  # the official code: 0.001 softplus(x) world units, capped at 0.3
         scales = (0.001 * F.softplus(scale)).clamp(max=0.3)
     sh = sh.unflatten(-1, (-1, 3)) * sh_damping(c.sh_degree, sh)  # (B, Vc, H, W, M, 3)

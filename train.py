@@ -80,6 +80,9 @@ class TrainConfig:
     lpips_weight: float = 0.05       # gamma of MSE + gamma LPIPS (paper 0.05); 0 when no weights
     lpips_dir: str = ""              # folder with VGG16 + LPIPS weights ("" : torch hub cache)
     ssim_weight: float = 0.0         # weight of (1 - SSIM), a stand-in where LPIPS is absent
+    loss_scales: int = 1             # > 1: add the MSE of render and target average-pooled by
+    #                                  2, 4, ... (this many scales in all; multiscale_mse); 1:
+    #                                  full resolution only (the paper)
     per_context_weight: float = 0.0  # weight of each context view rendered alone into the
     #                                  targets (per_context_loss); 0: the paper's joint render only
     match_weight: float = 0.0        # weight of the context views' plane-sweep matching term
@@ -195,6 +198,9 @@ def check_config(cfg, model_cfg):
     if cfg.match_weight and not model_cfg.depth_sweep:
         raise ValueError(f"--match_weight {cfg.match_weight}: needs the plane sweep it scores, "
                          f"--depth_sweep > 0 (got {model_cfg.depth_sweep})")
+    if cfg.loss_scales < 1:
+        raise ValueError(f"--loss_scales: expected >= 1 (1: full resolution only), "
+                         f"got {cfg.loss_scales}")
     if cfg.smooth_weight and model_cfg.centres != "depth":
         raise ValueError(f"--smooth_weight: smooths the inverse depth along each pixel's ray; "
                          f"needs centres='depth' (got centres={model_cfg.centres!r}, whose "
@@ -285,8 +291,9 @@ def load_lpips(cfg, rank):
     lpips = evaluation.LPIPS.load(folder)
     if lpips is None and rank == 0:
         stand_in = f" + {cfg.ssim_weight} (1 - SSIM) as a stand-in" if cfg.ssim_weight else " only"
+        scales = f" at {cfg.loss_scales} scales" if cfg.loss_scales > 1 else ""
         print(f"{evaluation.find_lpips_weights(folder)[2]}. Training with lpips_weight = 0: "
-              f"MSE{stand_in}.")
+              f"MSE{scales}{stand_in}.")
     return lpips
 
 
@@ -298,11 +305,25 @@ def photometric_loss(color, target, lpips, cfg):
     pred = color.permute(0, 1, 4, 2, 3)  # (B, Vt, 3, H, W)
     mse = F.mse_loss(pred, target)
     loss = mse
+    if cfg.loss_scales > 1:
+        loss = loss + multiscale_mse(pred, target, cfg.loss_scales)
     if lpips is not None:
         loss = loss + cfg.lpips_weight * lpips(pred, target).mean()
     if cfg.ssim_weight:
         loss = loss + cfg.ssim_weight * (1 - evaluation.ssim(pred, target).mean())
     return loss, mse
+
+
+def multiscale_mse(pred, target, scales):
+    """Sum over s = 1 .. scales - 1 of the MSE of pred and target (B, Vt, 3, H, W) average-pooled
+    by 2^s: the coarse-to-fine pyramid of direct image alignment (Lucas and Kanade 1981; DSO)
+    as a loss. A coarse pixel still overlaps a Gaussian a few fine pixels off, so a depth or pose
+    error of several pixels keeps a gradient towards the target."""
+    total = 0.0
+    for s in range(1, scales):
+        pool = lambda x: F.avg_pool2d(x.flatten(0, 1), 2 ** s)  # (B Vt, 3, H / 2^s, W / 2^s)
+        total = total + F.mse_loss(pool(pred), pool(target))
+    return total
 
 
 def context_renders(out, n_context, image_size, into_context=False):

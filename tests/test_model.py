@@ -601,6 +601,20 @@ def test_relative_and_absolute_scales_come_from_the_same_logits():
     assert a.scales.max() <= 0.3
 
 
+def test_splat_scale_multiplies_only_the_scales():
+    """splat_scale k: the same weights give k times the Gaussian scales and nothing else moves."""
+    base = make_model()
+    smaller = same_weights(base, splat_scale=0.3)
+    x = images(V=3)
+    with torch.no_grad():
+        a, b = base(x, 2), smaller(x, 2)
+    assert torch.allclose(b.scales, 0.3 * a.scales, rtol=1e-5)
+    for name in ("means", "opacities", "quats", "sh", "depth", "c2w", "K"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    with pytest.raises(ValueError, match="splat_scale"):
+        NAS3RConfig(splat_scale=0.0)
+
+
 def test_pixel_colour_adds_the_pixel_rgb_to_the_dc_term():
     with_colour = make_model()
     without = same_weights(with_colour, pixel_colour=False)

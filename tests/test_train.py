@@ -473,3 +473,26 @@ def test_cross_context_term_renders_each_context_view_into_the_other():
         step_cfg = dataclasses.replace(cfg, cross_context_weight=weight)
         losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
     assert losses[1] - losses[0] == pytest.approx(0.5 * term, rel=1e-4)
+
+
+def test_multiscale_mse_matches_block_means():
+    """multiscale_mse is the sum of the MSEs of 2 x 2 and 4 x 4 block means (reshape, not
+    avg_pool2d); stripes one pixel wide and their negative differ at full resolution but not
+    once pooled; loss_scales enters the loss and is refused below 1."""
+    torch.manual_seed(0)
+    pred, target = torch.rand(2, 1, 3, 8, 8), torch.rand(2, 1, 3, 8, 8)
+    blocks = lambda x, k: x.unflatten(-1, (8 // k, k)).unflatten(-3, (8 // k, k)).mean((-1, -3))
+    expected = sum(((blocks(pred, k) - blocks(target, k)) ** 2).mean() for k in (2, 4))
+    assert train.multiscale_mse(pred, target, 3).item() == pytest.approx(expected.item())
+    assert train.multiscale_mse(pred, target, 1) == 0
+    stripes = (torch.arange(8) % 2).float().expand(1, 1, 3, 8, 8)
+    assert ((stripes - (1 - stripes)) ** 2).mean() == 1
+    assert train.multiscale_mse(stripes, 1 - stripes, 3).item() == pytest.approx(0.0)
+    cfg, _ = micro_run(Path("unused"))
+    color = pred.permute(0, 1, 3, 4, 2)  # (B, Vt, H, W, 3), as the renderer returns it
+    plain = train.photometric_loss(color, target, None, cfg)[0]
+    scaled = train.photometric_loss(color, target, None,
+                                    dataclasses.replace(cfg, loss_scales=3))[0]
+    assert (scaled - plain).item() == pytest.approx(expected.item())
+    with pytest.raises(SystemExit):
+        micro_run(Path("unused"), "--loss_scales", "0")
