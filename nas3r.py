@@ -133,7 +133,8 @@ class NAS3RConfig:
     scale_activation: str = "relative"  # "relative" to the pixel footprint or "absolute" (world)
     splat_scale: float = 1.0         # "relative": a Gaussian's scale at a zero head output, in
     #                                  pixel footprints (depth / focal); smaller splats blend
-    #                                  fewer neighbours, so a depth edge costs less (README)
+    #                                  fewer neighbours, so a depth edge costs less (README:
+    #                                  at 0.3 in training, depth was no better)
     sh_degree: int = 0               # spherical-harmonic degree of the colours, 0..4
     pixel_colour: bool = True        # add the input pixel's colour to the predicted SH DC term
     mask_attention: bool = True      # False: targets leak into the context outputs (ablation)

@@ -13,11 +13,12 @@ One step (NAS3R Sec. 3, DESIGN.md sec. 5):
   4. loss = MSE + gamma LPIPS against the real target images: the only signal. No pose, depth
      or intrinsics ground truth is used; they are read only by validation (procedural runs:
      the "val" scenes, never the test scenes of eval.py). Optional terms, off by default (the
-     README has their measures): an SSIM stand-in for LPIPS; each context view rendered alone
-     into the targets (per_context_loss) or into the other context views (cross_context_loss);
-     the plane sweep's matching score of the context cameras (match_loss); edge-aware depth
-     smoothness (smoothness_loss); and self-distillation of the camera head towards its own
-     cameras refined by photometric bundle adjustment (distill_loss, distill_render);
+     README has their measures): an SSIM stand-in for LPIPS; the MSE at coarser scales too
+     (multiscale_mse); each context view rendered alone into the targets (per_context_loss) or
+     into the other context views (cross_context_loss); the plane sweep's matching score of
+     the context cameras (match_loss); edge-aware depth smoothness (smoothness_loss); and
+     self-distillation of the camera head towards its own cameras refined by photometric
+     bundle adjustment (distill_loss, distill_render);
   5. AdamW step with the step guards of the authors' code: skip a step whose gradients are
      non-finite or have an element above grad_skip, else clip the gradient norm to grad_clip.
 
