@@ -29,6 +29,7 @@ Shapes and camera conventions are those of render.py's docstring.
 """
 import argparse
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -623,6 +624,10 @@ def main(argv=None):
         rank, test, index, pose_prior, log)
     if world_size > 1:
         log(f"ranks in sync: {ranks_in_sync(model)}")
+        # DDP's reducer holds the process group and sits in reference cycles: left to the
+        # interpreter's exit, gloo's teardown aborted rank 0 in about 1 run in 10 on a busy CPU
+        del model, optimizer
+        gc.collect()
         dist.destroy_process_group()
 
 
