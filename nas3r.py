@@ -985,8 +985,8 @@ def sweep_normalised(g, K, c2w, planes, window=5):
     rays = lift_depth(torch.ones_like(g), K, torch.eye(4, dtype=g.dtype, device=g.device)
                       .expand(B, Vc, 4, 4))  # (B, Vc, H, W, 3): K^-1 [p + 0.5, 1]
     R, t = to_partner[..., :3, :3], to_partner[..., :3, 3]
-    turned = torch.einsum("bvij,bvhwj->bvhwi", R, rays)  # (B, Vc, H, W, 3): R K^-1 [p, 1]
-    # X_u = d_k R K^-1 [p, 1] + t: each pixel at each depth, in camera u (B, Vc, D, H, W, 3)
+    turned = torch.einsum("bvij,bvhwj->bvhwi", R, rays)  # (B, Vc, H, W, 3): R K^-1 [p + 0.5, 1]
+    # X_u = d_k R K^-1 [p + 0.5, 1] + t: each pixel at each depth, in camera u (B, Vc, D, H, W, 3)
     Xu = planes.view(D, 1, 1, 1) * turned[:, :, None] + t[:, :, None, None, None]
     z = Xu[..., 2]  # (B, Vc, D, H, W)
     in_front = z > 1e-3
@@ -1172,6 +1172,11 @@ class NAS3R(nn.Module):
         paper's 2-view timing. images (B, V, 3, H, W) -> NAS3ROutput with Vc = V."""
         return self.predict(images, self.check_inputs(images, intrinsics, min_views=1), intrinsics)
 
+    def normalise(self, images):
+        """Images in [0, 1] -> the network's input: ImageNet statistics, as VGGT and CroCo
+        (any shape ending in (3, H, W)); refine_poses reads the same normalised images."""
+        return (images - self.mean) / self.std
+
     def check_inputs(self, images, intrinsics, min_views=2):
         """Raise ValueError on malformed input; returns V."""
         if images.dim() != 5 or images.shape[2] != 3 or images.shape[1] < min_views:
@@ -1266,7 +1271,7 @@ class NAS3R(nn.Module):
     def predict(self, images, n_context, intrinsics):
         """The forward pass proper, after input checks (module docstring, step by step)."""
         B, V, _, H, W = images.shape
-        normed = (images - self.mean) / self.std  # ImageNet statistics, as VGGT and CroCo
+        normed = self.normalise(images)
         if intrinsics is not None:
             intrinsics = intrinsics.to(images.dtype)
         K_token = None

@@ -321,11 +321,9 @@ def multiscale_mse(pred, target, scales):
     by 2^s: the coarse-to-fine pyramid of direct image alignment (Lucas and Kanade 1981; DSO)
     as a loss. A coarse pixel still overlaps a Gaussian a few fine pixels off, so a depth or pose
     error of several pixels keeps a gradient towards the target."""
-    total = 0.0
-    for s in range(1, scales):
-        pool = lambda x: F.avg_pool2d(x.flatten(0, 1), 2 ** s)  # (B Vt, 3, H / 2^s, W / 2^s)
-        total = total + F.mse_loss(pool(pred), pool(target))
-    return total
+    pred, target = pred.flatten(0, 1), target.flatten(0, 1)  # (B Vt, 3, H, W)
+    return sum(F.mse_loss(F.avg_pool2d(pred, 2 ** s), F.avg_pool2d(target, 2 ** s))
+               for s in range(1, scales))  # each (B Vt, 3, H / 2^s, W / 2^s); 0 for scales = 1
 
 
 def context_renders(out, n_context, image_size, into_context=False):
@@ -399,9 +397,8 @@ def refined_cameras(model, images, out, n_context, steps):
     here in training (no gradient): images (B, V, 3, H, W) in [0, 1] -> c2w (B, V, 4, 4)."""
     net = unwrap(model)
     c = net.config
-    normed = (images - net.mean) / net.std
-    return nas3r.refine_poses(normed, out.K, out.c2w, n_context, c.near, c.far, steps,
-                              baseline=c.context_baseline)[0]
+    return nas3r.refine_poses(net.normalise(images), out.K, out.c2w, n_context, c.near, c.far,
+                              steps, baseline=c.context_baseline)[0]
 
 
 def distill_loss(c2w, refined):
@@ -451,15 +448,14 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
     targets = batch.images[:, batch.n_context:]  # (B, Vt, 3, H, W)
     loss, mse = photometric_loss(rendered.color, targets, lpips, cfg)
     loss = loss + extra
+    context = batch.images[:, :batch.n_context]  # (B, Vc, 3, H, W)
     if cfg.smooth_weight:
-        loss = loss + cfg.smooth_weight * smoothness_loss(out.depth,
-                                                          batch.images[:, :batch.n_context])
+        loss = loss + cfg.smooth_weight * smoothness_loss(out.depth, context)
     if cfg.per_context_weight:
         renders = context_renders(out, batch.n_context, tuple(batch.images.shape[-2:]))
         loss = loss + cfg.per_context_weight * per_context_loss(renders, targets)
     if cfg.cross_context_weight:
-        loss = loss + cfg.cross_context_weight * cross_context_loss(
-            out, batch.images[:, :batch.n_context], batch.n_context)
+        loss = loss + cfg.cross_context_weight * cross_context_loss(out, context, batch.n_context)
     if cfg.match_weight:
         loss = loss + cfg.match_weight * match_loss(out.cost)
     optimizer.zero_grad(set_to_none=True)

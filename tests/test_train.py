@@ -31,6 +31,25 @@ def micro_run(tmp_path, *extra):
     return train.parse_args(MICRO + ["--out_dir", str(tmp_path)] + list(extra))
 
 
+def room_batch():
+    """One procedural training room at 32 x 32: context frames 0 and 6, target frame 3."""
+    scene = data.ProceduralDataset("train", kind="room", image_size=(32, 32)).scene(0, [0, 6, 3])
+    return data.make_batch([scene], n_context=2)
+
+
+def step_losses(cfg, model_cfg, batch, *changes):
+    """train_step's loss on one batch from the same seed-1 weights, once per dict of TrainConfig
+    changes: the switch-on tests compare a term's weight against the loss it adds."""
+    losses = []
+    for change in changes:
+        torch.manual_seed(1)
+        model = nas3r.NAS3R(model_cfg)
+        sgd = torch.optim.SGD(model.parameters(), lr=0.0)  # the loss is taken before the step
+        step_cfg = dataclasses.replace(cfg, **change)
+        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    return losses
+
+
 def test_tiny_preset_lowers_the_loss():
     """30 steps of the tiny preset on one batch lower its photometric loss."""
     torch.manual_seed(0)
@@ -254,18 +273,11 @@ def test_per_context_renders_match_rendering_each_view_alone():
     assert train.per_context_loss(exact, target) == 0
     # the switch: train_step adds weight * the term to the plain loss of the same batch
     cfg, _ = micro_run(Path("unused"))
-    scene = data.ProceduralDataset("train", kind="room", image_size=(32, 32)).scene(0, [0, 6, 3])
-    batch = data.make_batch([scene], n_context=2)
+    batch = room_batch()
     torch.manual_seed(1)
     out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)  # the weights before any step
     term = train.per_context_loss(train.context_renders(out, 2, (32, 32)), batch.images[:, 2:])
-    losses = []
-    for weight in (0.0, 0.5):
-        torch.manual_seed(1)
-        model = nas3r.NAS3R(model_cfg)
-        step_cfg = dataclasses.replace(cfg, per_context_weight=weight)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)  # train_step sets the schedule's lr
-        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    losses = step_losses(cfg, model_cfg, batch, {}, {"per_context_weight": 0.5})
     assert losses[1] - losses[0] == pytest.approx(0.5 * term.item(), rel=1e-4)
 
 
@@ -292,26 +304,17 @@ def test_match_term_is_lowest_at_the_true_pose_and_enters_the_loss():
     assert c2w.grad[0, 1].abs().max() > 0
     # the switch: train_step adds weight * the term to the plain loss of the same batch
     cfg, model_cfg = micro_run(Path("unused"), "--depth_sweep", "8")
-    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
-                             .scene(0, [0, 6, 3])], n_context=2)
+    batch = room_batch()
     torch.manual_seed(1)
     out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)  # the weights before any step
     expected = train.match_loss(out.cost)
-    losses = []
-    for weight in (0.0, 0.5):
-        torch.manual_seed(1)
-        model = nas3r.NAS3R(model_cfg)
-        step_cfg = dataclasses.replace(cfg, match_weight=weight)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
-        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    losses = step_losses(cfg, model_cfg, batch, {}, {"match_weight": 0.5})
     assert losses[1] - losses[0] == pytest.approx(0.5 * expected.item(), rel=1e-4)
 
 
 def distill_setup(*extra):
     cfg, model_cfg = micro_run(Path("unused"), "--distill_steps", "4", *extra)
-    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
-                             .scene(0, [0, 6, 3])], n_context=2)
-    return cfg, model_cfg, batch
+    return cfg, model_cfg, room_batch()
 
 
 def test_distill_loss_is_the_mean_squared_pose_difference():
@@ -347,13 +350,8 @@ def test_distill_step_adds_the_term_towards_the_refined_cameras():
     assert (refined - out.c2w).abs().max() > 1e-4  # the refinement moved the cameras
     expected = train.distill_loss(out.c2w, refined).item()
     assert expected > 0
-    losses = []
-    for steps, weight in ((0, 1.0), (4, 0.5)):
-        torch.manual_seed(1)
-        model = nas3r.NAS3R(model_cfg)
-        step_cfg = dataclasses.replace(cfg, distill_steps=steps, distill_weight=weight)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
-        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    losses = step_losses(cfg, model_cfg, batch, {"distill_steps": 0},
+                         {"distill_steps": 4, "distill_weight": 0.5})
     assert losses[1] - losses[0] == pytest.approx(0.5 * expected, rel=1e-4)
 
 
@@ -388,10 +386,7 @@ def test_distill_render_renders_with_the_refined_cameras(distill_render):
                                                  batch.images[:, 2:], None, cfg)[0].item()
     moved = train.with_cameras(out, refined, 2)
     assert abs(loss_with(moved) - loss_with(out)) > 1e-4  # the two choices are told apart
-    torch.manual_seed(1)
-    model = nas3r.NAS3R(model_cfg)
-    sgd = torch.optim.SGD(model.parameters(), lr=0.0)
-    loss = train.train_step(model, sgd, batch, None, cfg, 0)["loss"]
+    loss, = step_losses(cfg, model_cfg, batch, {})
     assert loss == pytest.approx(loss_with(moved if distill_render else out), rel=1e-5)
     # the re-lifted centres depend on the depth and K, not on the head's c2w
     to_pose, to_depth = torch.autograd.grad(moved.means.sum(), [out.c2w, out.depth],
@@ -419,19 +414,12 @@ def test_smoothness_is_scale_free_and_spared_at_image_edges():
 
 def test_smooth_weight_enters_the_loss():
     cfg, model_cfg = micro_run(Path("unused"))
-    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
-                             .scene(0, [0, 6, 3])], n_context=2)
+    batch = room_batch()
     torch.manual_seed(1)
     out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)
     term = train.smoothness_loss(out.depth, batch.images[:, :2]).item()
     assert term > 0
-    losses = []
-    for weight in (0.0, 0.5):
-        torch.manual_seed(1)
-        model = nas3r.NAS3R(model_cfg)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
-        step_cfg = dataclasses.replace(cfg, smooth_weight=weight)
-        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    losses = step_losses(cfg, model_cfg, batch, {}, {"smooth_weight": 0.5})
     assert losses[1] - losses[0] == pytest.approx(0.5 * term, rel=1e-4)
 
 
@@ -460,18 +448,11 @@ def test_cross_context_term_renders_each_context_view_into_the_other():
     assert term.item() == pytest.approx(expected.item(), rel=1e-5)
     swapped = images[:, :2].flip(1)  # each view now scored against the other's image
     assert abs(train.cross_context_loss(out, swapped, 2).item() - term.item()) > 1e-4
-    batch = data.make_batch([data.ProceduralDataset("train", kind="room", image_size=(32, 32))
-                             .scene(0, [0, 6, 3])], n_context=2)
+    batch = room_batch()
     torch.manual_seed(1)
     out = nas3r.NAS3R(model_cfg)(batch.images, n_context=2)
     term = train.cross_context_loss(out, batch.images[:, :2], 2).item()
-    losses = []
-    for weight in (0.0, 0.5):
-        torch.manual_seed(1)
-        model = nas3r.NAS3R(model_cfg)
-        sgd = torch.optim.SGD(model.parameters(), lr=0.0)
-        step_cfg = dataclasses.replace(cfg, cross_context_weight=weight)
-        losses.append(train.train_step(model, sgd, batch, None, step_cfg, 0)["loss"])
+    losses = step_losses(cfg, model_cfg, batch, {}, {"cross_context_weight": 0.5})
     assert losses[1] - losses[0] == pytest.approx(0.5 * term, rel=1e-4)
 
 
@@ -486,7 +467,7 @@ def test_multiscale_mse_matches_block_means():
     assert train.multiscale_mse(pred, target, 3).item() == pytest.approx(expected.item())
     assert train.multiscale_mse(pred, target, 1) == 0
     stripes = (torch.arange(8) % 2).float().expand(1, 1, 3, 8, 8)
-    assert ((stripes - (1 - stripes)) ** 2).mean() == 1
+    assert torch.nn.functional.mse_loss(stripes, 1 - stripes) == 1  # apart at full resolution
     assert train.multiscale_mse(stripes, 1 - stripes, 3).item() == pytest.approx(0.0)
     cfg, _ = micro_run(Path("unused"))
     color = pred.permute(0, 1, 3, 4, 2)  # (B, Vt, H, W, 3), as the renderer returns it
