@@ -12,9 +12,9 @@ Sections
                    view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
                    CPU peer benchmark, so the numbers compare).
   model            the tiny preset's forward + backward at B = 4, V = 3, 64^2 (and the plain
-                   model's), its evaluation-mode forward with and without the pose refinement,
-                   and the parameters and 2-view GMac of the full-scale presets beside the
-                   paper's numbers.
+                   model's), its evaluation-mode forward with the pose refinement and its
+                   restarts, without the restarts and without either, and the parameters and
+                   2-view GMac of the full-scale presets beside the paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
                    N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
                    overlapping, lifted from two context views' depth maps), 64^2, SH degree 0 and 1.
@@ -194,8 +194,9 @@ def bench_training_render(args):
 def bench_model(args):
     """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
     its measures (cost volume, context baseline, pose refinement); its evaluation-mode forward
-    with and without the pose refinement; and the full-scale presets' parameters and 2-view GMac
-    beside the paper's Tab. "Inference efficiency"."""
+    with the pose refinement and its restarts, without the restarts and without either; and the
+    full-scale presets' parameters and 2-view GMac beside the paper's Tab. "Inference
+    efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -226,9 +227,11 @@ def bench_model(args):
         print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
               f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
     # evaluation mode: the pose refinement (pose_refine_steps) runs there only
-    for steps in (tiny.pose_refine_steps, 0):
+    for steps, starts in ((tiny.pose_refine_steps, tiny.pose_refine_starts),
+                          (tiny.pose_refine_steps, 0), (0, 0)):
         torch.manual_seed(0)
-        model = nas3r.NAS3R(dataclasses.replace(tiny, pose_refine_steps=steps)).to(device).eval()
+        model = nas3r.NAS3R(dataclasses.replace(tiny, pose_refine_steps=steps,
+                                                pose_refine_starts=starts)).to(device).eval()
         times = []
         with torch.no_grad():
             for _ in range((args.reps or 5) + 1):
@@ -237,8 +240,8 @@ def bench_model(args):
                 model(images, n_context=2)
                 sync()
                 times.append(time.perf_counter() - t0)
-        print(f"{'tiny, eval mode':28s} pose_refine_steps {steps:2d}: forward "
-              f"{statistics.median(times[1:]) * 1e3:.1f} ms")
+        print(f"{'tiny, eval mode':28s} pose_refine_steps {steps:2d}, starts {starts:2d}: "
+              f"forward {statistics.median(times[1:]) * 1e3:.1f} ms")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
     for name, (p_params, p_gmac) in paper.items():

@@ -33,12 +33,13 @@ transforms.json.
     python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
     python eval.py --ckpt runs/tiny/ckpt.pt --split val           # train.py's validation scenes
     python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-steps 0 # without the refinement
+    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-starts 0 # ... or without its restarts
     python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
     python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
 
 The first writes RUN/eval/metrics.json, a table per gap and pictures of 4 scenes; for the tiny
 preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU before the pose
-refinement, whose 40 steps add about 12 s (README).
+refinement, whose 40 steps and restarts add to it (README, "What to expect").
 
 Shapes and camera conventions (B, V, Vc, Vt, N, M, H, W; OpenCV c2w; K in pixels; wxyz
 quaternions; z-depth) are those written once in render.py's docstring.
@@ -933,10 +934,14 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
                         "depth: each map median-scaled to the ground truth"]
     if lpips is None:
         metrics["notes"].append("LPIPS unavailable: no pretrained VGG16 / LPIPS weights")
-    steps = getattr(getattr(model, "config", None), "pose_refine_steps", 0)
+    config = getattr(model, "config", None)
+    steps = getattr(config, "pose_refine_steps", 0)
     if steps:
+        starts = getattr(config, "pose_refine_starts", 0)
+        restarts = f", restarted from {starts} directions" if starts else ""
         metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
-                                f"adjustment in the model (pose_refine_steps; no ground truth)")
+                                f"adjustment in the model{restarts} (pose_refine_steps; no "
+                                f"ground truth)")
     metrics["scenes"] = records
     return metrics
 
@@ -1079,6 +1084,12 @@ def parse_args(argv=None):
     p.add_argument("--pose-refine-steps", type=int,
                    help="steps of photometric bundle adjustment of the predicted cameras in the "
                    "forward pass (nas3r.refine_poses); default: the checkpoint's (0: none)")
+    p.add_argument("--pose-refine-starts", type=int,
+                   help="restart directions of that refinement (0, 6, 14 or 26: "
+                   "nas3r.start_directions); default: the checkpoint's")
+    p.add_argument("--pose-refine-survivors", type=int,
+                   help="starts each camera group takes through the refinement's fine half "
+                   "(1 + starts: every start); default: the checkpoint's")
     g = p.add_argument_group("data")
     g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
                    "instant-ngp, LLFF); default: the checkpoint's training data")
@@ -1113,6 +1124,9 @@ def main(argv=None):
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     changes = {} if args.pose_refine_steps is None else {"pose_refine_steps":
                                                           args.pose_refine_steps}
+    for name in ("pose_refine_starts", "pose_refine_survivors"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)

@@ -56,8 +56,9 @@ per-plane logits: depth then comes from matching, as in MVS networks, and the ma
 reaches the cameras. pose_refine_steps > 0 refines the predicted cameras in eval mode by
 photometric bundle adjustment against view 0 (refine_poses): normalised gradient descent on the
 plane sweep's matching score (match_cost); the tiny preset takes 40 steps, since its camera head
-alone did not beat the pose prior on new rooms (README). translation_scale multiplies the
-translations.
+alone did not beat the pose prior on new rooms (README), and restarts their first half from the 6
+axis directions of the translation (pose_refine_starts, start_directions), since a descent stays
+in the basin it starts in. translation_scale multiplies the translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -84,6 +85,7 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SH_C0 = 0.28209479177387814  # Y_0^0 = 1 / (2 sqrt(pi)); render.py's colour is SH_C0 * dc + 0.5
 SWEEP_TEMPERATURE = 0.02  # softmax temperature over a plane sweep's costs (sweep_depth, match_cost)
+START_COUNTS = (0, 6, 14, 26)  # pose_refine_starts: restart directions of the cube grid
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -91,8 +93,8 @@ IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R'
 
 @dataclass(frozen=True)
 class NAS3RConfig:
-    """Everything that defines a NAS3R model. Defaults: the "tiny" preset, except the depth range
-    (the paper's [1, 100] here)."""
+    """Everything that defines a NAS3R model. Defaults: the "tiny" preset's sizes, with the
+    paper's depth range [1, 100] and none of the tiny scale's measures (PRESETS["tiny"])."""
     # backbone
     arch: str = "vggt"               # "vggt" (frame/global decoder) or "croco" (2 cross stacks)
     image_size: tuple = (64, 64)     # (H, W) the preset is sized for; any multiple of the patch
@@ -158,6 +160,13 @@ class NAS3RConfig:
     #                                  cameras by this many steps of photometric bundle
     #                                  adjustment against view 0 (refine_poses); training renders
     #                                  with the head's cameras (README); 0: off (the paper)
+    pose_refine_starts: int = 0      # with pose_refine_steps > 0: restart the refinement's first
+    #                                  (1/4-resolution) half from this many more translation
+    #                                  directions (6, 14 or 26, start_directions) and go on from
+    #                                  the best starts; 0: the head's cameras only
+    pose_refine_survivors: int = 2   # with pose_refine_starts: how many of the starts (the best
+    #                                  at the switch) each view group takes through the
+    #                                  1/2-resolution half; the best result of those is kept
     depth_sweep: int = 0             # > 0: depth from a plane sweep of this many inverse-depth
     #                                  planes in [near, far] between the context views, warped
     #                                  with the predicted cameras (plane_sweep_cost): depth =
@@ -202,6 +211,12 @@ class NAS3RConfig:
             raise ValueError(f"splat_scale: expected > 0, got {self.splat_scale}")
         if self.pose_refine_steps < 0:
             raise ValueError(f"pose_refine_steps: expected >= 0, got {self.pose_refine_steps}")
+        if self.pose_refine_starts not in START_COUNTS:
+            raise ValueError(f"pose_refine_starts: expected one of {START_COUNTS}, "
+                             f"got {self.pose_refine_starts}")
+        if self.pose_refine_survivors < 1:
+            raise ValueError(f"pose_refine_survivors: expected >= 1, "
+                             f"got {self.pose_refine_survivors}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
             raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, "
                              f"got {self.depth_sweep}")
@@ -226,10 +241,12 @@ PRESETS = {
     # with the true poses as supervision; and a fixed context baseline, without which depth
     # collapsed onto its near bound (README, "What the tiny scale needs"); and, at evaluation,
     # 40 steps of photometric bundle adjustment of the predicted cameras (refine_poses), which the
-    # camera head alone did not learn to replace.
+    # camera head alone did not learn to replace, restarted from the 6 axis directions with 2
+    # survivors (the head's translation direction is often in the wrong basin: README).
     # --correlation_radius 0 --context_baseline 0 --pose_refine_steps 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
-                        context_baseline=0.5, pose_refine_steps=40),
+                        context_baseline=0.5, pose_refine_steps=40, pose_refine_starts=6,
+                        pose_refine_survivors=2),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -1027,8 +1044,20 @@ def downsample_view(images, K, factor):
     return small, K * scale
 
 
+def start_directions(n, like):
+    """The n unit directions (n, 3) from which refine_poses restarts the translations: the
+    non-zero points of the cube grid {-1, 0, 1}^3 with 1 non-zero entry (n = 6: the axes), 1 or 3
+    (n = 14: and the diagonals) or any number (n = 26), normalised; n = 0 gives none."""
+    if n not in START_COUNTS:
+        raise ValueError(f"pose_refine_starts: expected one of {START_COUNTS}, got {n}")
+    grid = torch.cartesian_prod(*[torch.tensor([-1.0, 0.0, 1.0])] * 3)  # (27, 3)
+    nonzero = (grid != 0).sum(-1)  # (27,)
+    counts = torch.tensor({0: [], 6: [1], 14: [1, 3], 26: [1, 2, 3]}[n], dtype=nonzero.dtype)
+    return F.normalize(grid[torch.isin(nonzero, counts)], dim=-1).to(like)  # (n, 3)
+
+
 def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_planes=16,
-                 rot_step=4.0, move_step=0.3):
+                 rot_step=4.0, move_step=0.3, starts=0, survivors=2):
     """Photometric bundle adjustment of the predicted cameras, a few steps inside the forward
     pass. Every view but view 0 gets a rotation increment w (R <- R q(w), q the unit quaternion
     [1, w / 2], about exp(w) for small w) and a translation increment, chosen by normalised
@@ -1047,6 +1076,15 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     feature-metric bundle adjustment (Tang and Tan 2019), with the plane sweep's best depth per
     pixel standing in for the depth those methods optimise jointly.
 
+    Restarts (starts = 6, 14 or 26, start_directions): a descent finds the basin it starts in,
+    and the head's translation direction is often in the wrong one. So the 1/4-resolution half
+    also runs from `starts` more starts, each the head's cameras with every view's translation
+    turned to one direction d of the cube grid (length kept: t_v <- |t_v| d), all in one batch
+    (B (1 + starts) scenes, each start a candidate too); at the switch to 1/2 resolution each
+    group goes on from the `survivors` starts whose iterates match best there, and keeps the
+    best candidate of all. With survivors = 1 + starts this is exactly the best of separate
+    runs from each start.
+
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
     B, V = c2w.shape[:2]
@@ -1061,48 +1099,81 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     move_steps = [move_step * a for a in decay]
     renormalise = baseline > 0 and n_context >= 2
 
-    def apply(w, t):  # increments (B, V - 1, 3) -> c2w (B, V, 4, 4)
+    def apply(base, w, t):  # start c2w (b, V, 4, 4), increments (b, V - 1, 3) -> c2w
         q = quat_to_rotmat(torch.cat([torch.ones_like(w[..., :1]), w / 2], -1))
-        c = torch.cat([c2w[:, :1], rigid(c2w[:, 1:, :3, :3] @ q, c2w[:, 1:, :3, 3] + t)], 1)
+        c = torch.cat([base[:, :1], rigid(base[:, 1:, :3, :3] @ q, base[:, 1:, :3, 3] + t)], 1)
         if renormalise:
             c = torch.cat([normalise_baseline(c[:, :n_context], n_context, baseline),
                            c[:, n_context:]], 1)
         return c
 
-    def scores(terms):  # (B, V) -> (B, V): the group cost each view is judged by
-        group = terms[:, :n_context].sum(1, keepdim=True).expand(B, n_context)
+    def scores(terms):  # (b, V) -> (b, V): the group cost each view is judged by
+        group = terms[:, :n_context].sum(1, keepdim=True).expand(-1, n_context)
         return torch.cat([group, terms[:, n_context:]], 1)
 
-    sweep = lambda f, c: match_cost(sweep_normalised(*pyramid[f], c, planes))  # (B, V)
-    w = torch.zeros(B, V - 1, 3, dtype=c2w.dtype, device=c2w.device)
-    t = torch.zeros_like(w)
-    best = apply(w, t)
+    def sweep(f, c, copies=1):  # (copies B, V, 4, 4) -> terms (copies B, V)
+        g, K_f = pyramid[f]
+        if copies > 1:  # every start of a scene reads the same images
+            g, K_f = (x.repeat_interleave(copies, 0) for x in (g, K_f))
+        return match_cost(sweep_normalised(g, K_f, c, planes))
+
+    def descend(base, w, t, step_ids, level, copies=1, keep=None):  # normalised gradient steps
+        step_scale = scale.repeat_interleave(copies, 0)
+        with torch.enable_grad():
+            for i in step_ids:
+                w.requires_grad_(True)
+                t.requires_grad_(True)
+                c = apply(base, w, t)
+                terms = sweep(level, c, copies)  # (copies B, V)
+                gw, gt = torch.autograd.grad(terms.sum(), [w, t])
+                if keep is not None:  # the iterate this step starts from is a candidate too
+                    keep(c.detach(), terms.detach())
+                unit = lambda g: g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                w = (w - rot_steps[i] * unit(gw)).detach()
+                t = (t - move_steps[i] * step_scale * unit(gt)).detach()
+        return w, t
+
+    zeros = torch.zeros(B, V - 1, 3, dtype=c2w.dtype, device=c2w.device)
+    best = apply(c2w, zeros, zeros)
     first = best_terms = sweep(2, best)  # candidates are judged at 1/2 resolution
     best_score = scores(first)
 
-    def keep_better(c, terms):
+    def pick(x, index):  # x (B, S', V', ...), index (B, k, V') -> (B, k, V', ...) per view
+        index = index.view(*index.shape, *[1] * (x.dim() - 3)).expand(*index.shape, *x.shape[3:])
+        return torch.gather(x, 1, index)
+
+    def keep_better(c, terms):  # c (B k, V, 4, 4), terms (B k, V): k copies per scene
         nonlocal best, best_terms, best_score
-        score = scores(terms)
+        k = len(terms) // B
+        score = scores(terms).unflatten(0, (B, k))  # (B, k, V)
+        j = score.argmin(1, keepdim=True)  # (B, 1, V): each group's best copy
+        c, terms = pick(c.unflatten(0, (B, k)), j)[:, 0], pick(terms.unflatten(0, (B, k)), j)[:, 0]
+        score = pick(score, j)[:, 0]  # (B, V)
         better = score < best_score  # (B, V)
         best = torch.where(better[..., None, None], c, best)
         best_terms = torch.where(better, terms, best_terms)
         best_score = torch.minimum(score, best_score)
 
-    with torch.enable_grad():
-        for i in range(steps):
-            level = 4 if i < steps // 2 else 2
-            w.requires_grad_(True)
-            t.requires_grad_(True)
-            c = apply(w, t)
-            terms = sweep(level, c)  # (B, V)
-            gw, gt = torch.autograd.grad(terms.sum(), [w, t])
-            if level == 2:  # the iterate this step starts from is a candidate too
-                keep_better(c.detach(), terms.detach())
-            unit = lambda g: g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            w = (w - rot_steps[i] * unit(gw)).detach()
-            t = (t - move_steps[i] * scale * unit(gt)).detach()
-    c = apply(w, t)
-    keep_better(c, sweep(2, c))
+    coarse, fine = range(steps // 2), range(steps // 2, steps)
+    S = 1 + starts
+    base = c2w[:, None].repeat(1, S, 1, 1, 1)  # (B, S, V, 4, 4): start 0 is the head's cameras
+    base[:, 1:, 1:, :3, 3] = dist[:, None] * start_directions(starts, c2w)[None, :, None]
+    base = base.flatten(0, 1)  # (B S, V, 4, 4), the starts of a scene side by side
+    w, t = zeros.repeat_interleave(S, 0), zeros.repeat_interleave(S, 0)  # (B S, V - 1, 3) each
+    if S > 1:  # every start is a candidate, as the head's is
+        c = apply(base, w, t)
+        keep_better(c, sweep(2, c, S))
+    w, t = descend(base, w, t, coarse, 4, S)
+    k = min(survivors, S)
+    if k < S:  # each group goes on from its k starts that match best at 1/2 resolution
+        c = apply(base, w, t)
+        score = scores(sweep(2, c, S)).unflatten(0, (B, S))  # (B, S, V)
+        order = score.argsort(dim=1, stable=True)[:, :k]  # (B, k, V); a scene's context views agree
+        take = lambda x, views: pick(x.unflatten(0, (B, S)), views).flatten(0, 1)  # (B k, ...)
+        base, w, t = take(base, order), take(w, order[..., 1:]), take(t, order[..., 1:])
+    w, t = descend(base, w, t, fine, 2, copies=k, keep=keep_better)
+    c = apply(base, w, t)
+    keep_better(c, sweep(2, c, k))
     return best, first, best_terms
 
 
@@ -1242,7 +1313,9 @@ class NAS3R(nn.Module):
             c2w = normalise_baseline(c2w, n_context, c.context_baseline)
         if c.pose_refine_steps and not self.training and c2w.shape[1] >= 2:
             c2w = refine_poses(images, intrinsics, c2w, n_context, c.near, c.far,
-                               c.pose_refine_steps, baseline=c.context_baseline)[0]
+                               c.pose_refine_steps, baseline=c.context_baseline,
+                               starts=c.pose_refine_starts,
+                               survivors=c.pose_refine_survivors)[0]
         return c2w, intrinsics
 
     def centres(self, hooks, grid, images, K, c2w):

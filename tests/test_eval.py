@@ -531,12 +531,14 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
 
 def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
-    that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras; a
+    that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras, and
+    --pose-refine-starts / --pose-refine-survivors with its restarts (which move them again); a
     procedural split other than test / val is refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
             "--prior-scenes", "6", "--n-figures", "0"]
     ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--out", str(tmp_path / "ba")])
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
+                    "--out", str(tmp_path / "ba")])
     plain, ba = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("plain", "ba"))
     assert [r["name"] for r in plain["scenes"]] == ["val-000000000", "val-000000001"]
     assert not any("bundle adjustment" in n for n in plain["notes"])
@@ -544,6 +546,17 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     assert all(a["model"]["rot"] != b["model"]["rot"]
                for a, b in zip(plain["scenes"], ba["scenes"]))
     assert ba["baseline"] == plain["baseline"]  # the baselines do not depend on the model
+    for survivors in ("1", "7"):
+        ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "6",
+                        "--pose-refine-survivors", survivors, "--out", str(tmp_path / survivors)])
+    one, every = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("1", "7"))
+    assert any("restarted from 6 directions" in n for n in one["notes"])
+    assert not any("restarted" in n for n in ba["notes"])
+    assert one["scenes"][0]["model"]["rot"] != ba["scenes"][0]["model"]["rot"]
+    cams = lambda m: [(r["model"]["rot"], r["model"]["trans"]) for r in m["scenes"]]
+    assert cams(one) != cams(every)  # 1 survivor or all 7 go through the fine half
+    with pytest.raises(ValueError, match="pose_refine_survivors"):
+        ev.main(args + ["--pose-refine-survivors", "0", "--out", str(tmp_path / "x")])
     model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), pose_refine_steps=7)
     assert model.config.pose_refine_steps == 7
     with pytest.raises(ValueError, match="--split"):

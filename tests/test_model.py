@@ -21,7 +21,7 @@ from nas3r import (IDENTITY_FOV, IMAGENET_MEAN, IMAGENET_STD, PRESETS, SH_C0, NA
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
                    correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
-                   sweep_depth, sweep_planes, refine_poses, match_cost)
+                   sweep_depth, sweep_planes, refine_poses, match_cost, start_directions)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -360,6 +360,68 @@ def test_pose_refinement_never_matches_worse_and_adjusts_groups_apart():
     assert (other[:, 2:] - refined[:, 2:]).abs().max() > 0
 
 
+def test_start_directions_are_the_cube_grid():
+    """6: the axes; 14: and the 8 diagonals; 26: every non-zero point of {-1, 0, 1}^3; unit,
+    distinct and closed under d -> -d; other counts refused."""
+    for n, ones in ((6, {1}), (14, {1, 3}), (26, {1, 2, 3})):
+        d = start_directions(n, torch.zeros(()))
+        assert d.shape == (n, 3) and torch.allclose(d.norm(dim=-1), torch.ones(n))
+        assert len({tuple(x) for x in d.tolist()}) == n
+        assert {int(k) for k in (d != 0).sum(-1)} == ones
+        assert torch.cdist(-d, d).min(1).values.max() < 1e-6  # -d is in the set
+    assert start_directions(0, torch.zeros(())).shape == (0, 3)
+    with pytest.raises(ValueError, match="pose_refine_starts"):
+        start_directions(8, torch.zeros(()))
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_pose_refinement_restarts_recover_a_wrong_translation_direction(seed):
+    """From the truth with the translation turned by 120 deg, plain refinement stays in the wrong
+    basin (> 60 deg off); restarted from the 6 axis directions it finds the truth's (< 15 deg,
+    rotation < 3 deg) and matches better."""
+    normed, K, truth = room_pair(seed)
+    start = turned(truth, 0.0, 120.0)
+    plain = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5)
+    restarted = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5, starts=6,
+                             survivors=2)
+    assert pose_error_deg(plain[0], truth)[1] > 60
+    rot, trans = pose_error_deg(restarted[0], truth)
+    assert rot < 3 and trans < 15, (rot, trans)
+    assert restarted[2].sum() < plain[2].sum()
+    assert torch.allclose(restarted[0][:, 1, :3, 3].norm(dim=-1), torch.tensor(0.5), atol=1e-4)
+
+
+def test_pose_refinement_restarts_equal_the_best_of_separate_runs():
+    """With every start surviving, refine_poses(starts=6) is, group by group, the best of 7
+    plain runs: from the head's cameras and from each with every translation turned to one axis
+    (length kept); with 2 survivors each group's result is one of those 7 runs' results."""
+    x = images(B=2, V=4, h=32, w=32)
+    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 4, 3, 3)
+    c2w = random_cameras(2, 4, seed=3, dtype=torch.float32)[0]
+    c2w[:, 0] = torch.eye(4)
+    c2w[..., :3, :3] = torch.eye(3)
+    c2w[..., :3, 3] *= 0.2
+    starts = [c2w]
+    for d in torch.eye(3).repeat_interleave(2, 0) * torch.tensor([1.0, -1.0]).repeat(3)[:, None]:
+        s = c2w.clone()
+        s[:, 1:, :3, 3] = s[:, 1:, :3, 3].norm(dim=-1, keepdim=True) * d
+        starts.append(s)
+    runs = [refine_poses(x, K, s, 2, 0.5, 10.0, 6, baseline=0.5) for s in starts]
+    c2ws = torch.stack([r[0] for r in runs], 1)  # (B, 7, V, 4, 4)
+    terms = torch.stack([r[2] for r in runs], 1)  # (B, 7, V)
+    group = torch.cat([terms[:, :, :2].sum(2, keepdim=True).expand(-1, -1, 2), terms[:, :, 2:]], 2)
+    j = group.argmin(1)  # (B, V)
+    expected = torch.stack([c2ws[b, j[b, v], v] for b in range(2) for v in range(4)]).view(
+        2, 4, 4, 4)
+    every = refine_poses(x, K, c2w, 2, 0.5, 10.0, 6, baseline=0.5, starts=6, survivors=7)
+    assert torch.allclose(every[0], expected, atol=1e-4)
+    assert torch.equal(every[1], runs[0][1])  # the start's terms are the head's cameras'
+    assert (j > 0).any()  # some group is better off from another start: the check has teeth
+    two = refine_poses(x, K, c2w, 2, 0.5, 10.0, 6, baseline=0.5, starts=6, survivors=2)[0]
+    gap = (two[:, None] - c2ws).abs().flatten(3).amax(-1).amin(1)  # (B, V) to the nearest run
+    assert gap.max() < 1e-4
+
+
 def test_pose_refinement_is_wired_in_eval_mode_only():
     """pose_refine_steps: in eval mode the model's cameras are refine_poses of the head's
     cameras (everything else unchanged); in training mode they are the head's."""
@@ -375,6 +437,12 @@ def test_pose_refinement_is_wired_in_eval_mode_only():
     assert torch.allclose(out.c2w, expected, atol=1e-5)
     assert (out.c2w - head.c2w).abs().max() > 1e-4  # refinement moved the cameras
     assert torch.equal(out.K, head.K) and torch.equal(out.opacities, head.opacities)
+    restarted = make_model(context_baseline=0.5, pose_refine_steps=4, pose_refine_starts=6,
+                           pose_refine_survivors=2).eval()
+    with torch.no_grad():
+        expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
+                                starts=6, survivors=2)[0]
+        assert torch.allclose(restarted(x, 2).c2w, expected, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- initialisation
@@ -731,6 +799,9 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(translation_scale=0.0), "translation_scale"),
     (dict(context_baseline=-1.0), "context_baseline"),
     (dict(pose_refine_steps=-1), "pose_refine_steps"), (dict(depth_sweep=-2), "depth_sweep"),
+    (dict(pose_refine_steps=4, pose_refine_starts=5), "pose_refine_starts"),
+    (dict(pose_refine_steps=4, pose_refine_starts=6, pose_refine_survivors=0),
+     "pose_refine_survivors"),
     (dict(depth_sweep=1), "depth_sweep"),
     (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])
