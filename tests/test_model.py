@@ -443,6 +443,7 @@ def test_pose_refinement_is_wired_in_eval_mode_only():
         expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
                                 starts=6, survivors=2)[0]
         assert torch.allclose(restarted(x, 2).c2w, expected, atol=1e-5)
+    assert (expected - out.c2w).abs().max() > 1e-4  # the restarts moved the cameras again
 
 
 # ----------------------------------------------------------------------------- initialisation
