@@ -1122,11 +1122,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    changes = {} if args.pose_refine_steps is None else {"pose_refine_steps":
-                                                          args.pose_refine_steps}
-    for name in ("pose_refine_starts", "pose_refine_survivors"):
-        if getattr(args, name) is not None:
-            changes[name] = getattr(args, name)
+    names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_survivors")
+    changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)

@@ -85,7 +85,10 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 SH_C0 = 0.28209479177387814  # Y_0^0 = 1 / (2 sqrt(pi)); render.py's colour is SH_C0 * dc + 0.5
 SWEEP_TEMPERATURE = 0.02  # softmax temperature over a plane sweep's costs (sweep_depth, match_cost)
-START_COUNTS = (0, 6, 14, 26)  # pose_refine_starts: restart directions of the cube grid
+# pose_refine_starts -> which points of the cube grid {-1, 0, 1}^3 (by their number of non-zero
+# entries) refine_poses restarts the translations from: the axes, and the diagonals, all of them
+START_NONZERO = {0: (), 6: (1,), 14: (1, 3), 26: (1, 2, 3)}
+START_COUNTS = tuple(START_NONZERO)
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -1052,7 +1055,7 @@ def start_directions(n, like):
         raise ValueError(f"pose_refine_starts: expected one of {START_COUNTS}, got {n}")
     grid = torch.cartesian_prod(*[torch.tensor([-1.0, 0.0, 1.0])] * 3)  # (27, 3)
     nonzero = (grid != 0).sum(-1)  # (27,)
-    counts = torch.tensor({0: [], 6: [1], 14: [1, 3], 26: [1, 2, 3]}[n], dtype=nonzero.dtype)
+    counts = torch.tensor(START_NONZERO[n], dtype=nonzero.dtype)
     return F.normalize(grid[torch.isin(nonzero, counts)], dim=-1).to(like)  # (n, 3)
 
 
@@ -1117,8 +1120,10 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
             g, K_f = (x.repeat_interleave(copies, 0) for x in (g, K_f))
         return match_cost(sweep_normalised(g, K_f, c, planes))
 
+    unit = lambda g: g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # (..., 3) directions
+
     def descend(base, w, t, step_ids, level, copies=1, keep=None):  # normalised gradient steps
-        step_scale = scale.repeat_interleave(copies, 0)
+        step_scale = scale.repeat_interleave(copies, 0)  # (copies B, V - 1, 1)
         with torch.enable_grad():
             for i in step_ids:
                 w.requires_grad_(True)
@@ -1128,15 +1133,9 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
                 gw, gt = torch.autograd.grad(terms.sum(), [w, t])
                 if keep is not None:  # the iterate this step starts from is a candidate too
                     keep(c.detach(), terms.detach())
-                unit = lambda g: g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 w = (w - rot_steps[i] * unit(gw)).detach()
                 t = (t - move_steps[i] * step_scale * unit(gt)).detach()
         return w, t
-
-    zeros = torch.zeros(B, V - 1, 3, dtype=c2w.dtype, device=c2w.device)
-    best = apply(c2w, zeros, zeros)
-    first = best_terms = sweep(2, best)  # candidates are judged at 1/2 resolution
-    best_score = scores(first)
 
     def pick(x, index):  # x (B, S', V', ...), index (B, k, V') -> (B, k, V', ...) per view
         index = index.view(*index.shape, *[1] * (x.dim() - 3)).expand(*index.shape, *x.shape[3:])
@@ -1159,10 +1158,14 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     base = c2w[:, None].repeat(1, S, 1, 1, 1)  # (B, S, V, 4, 4): start 0 is the head's cameras
     base[:, 1:, 1:, :3, 3] = dist[:, None] * start_directions(starts, c2w)[None, :, None]
     base = base.flatten(0, 1)  # (B S, V, 4, 4), the starts of a scene side by side
-    w, t = zeros.repeat_interleave(S, 0), zeros.repeat_interleave(S, 0)  # (B S, V - 1, 3) each
-    if S > 1:  # every start is a candidate, as the head's is
-        c = apply(base, w, t)
-        keep_better(c, sweep(2, c, S))
+    w = torch.zeros(B * S, V - 1, 3, dtype=c2w.dtype, device=c2w.device)  # increments, start 0
+    t = torch.zeros_like(w)
+    c = apply(base, w, t)  # (B S, V, 4, 4): the starts, renormalised
+    terms = sweep(2, c, S)  # (B S, V): candidates are judged at 1/2 resolution
+    # the head's start is the first best; every other start is a candidate too
+    best, first = c[::S], terms[::S]  # (B, V, 4, 4), (B, V)
+    best_terms, best_score = first, scores(first)
+    keep_better(c, terms)
     w, t = descend(base, w, t, coarse, 4, S)
     k = min(survivors, S)
     if k < S:  # each group goes on from its k starts that match best at 1/2 resolution
