@@ -227,11 +227,13 @@ def bench_model(args):
         print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
               f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
     # evaluation mode: the pose refinement (pose_refine_steps) runs there only
-    for steps, starts in ((tiny.pose_refine_steps, tiny.pose_refine_starts),
-                          (tiny.pose_refine_steps, 0), (0, 0)):
+    refine = tiny.pose_refine_steps
+    for steps, starts, grid in ((refine, tiny.pose_refine_starts, tiny.pose_refine_grid),
+                                (refine, 6, 0), (refine, 0, 0), (0, 0, 0)):
         torch.manual_seed(0)
         model = nas3r.NAS3R(dataclasses.replace(tiny, pose_refine_steps=steps,
-                                                pose_refine_starts=starts)).to(device).eval()
+                                                pose_refine_starts=starts,
+                                                pose_refine_grid=grid)).to(device).eval()
         times = []
         with torch.no_grad():
             for _ in range((args.reps or 5) + 1):
@@ -240,8 +242,8 @@ def bench_model(args):
                 model(images, n_context=2)
                 sync()
                 times.append(time.perf_counter() - t0)
-        print(f"{'tiny, eval mode':28s} pose_refine_steps {steps:2d}, starts {starts:2d}: "
-              f"forward {statistics.median(times[1:]) * 1e3:.1f} ms")
+        print(f"{'tiny, eval mode':28s} pose_refine_steps {steps:2d}, starts {starts:2d}, "
+              f"grid {grid:2d}: forward {statistics.median(times[1:]) * 1e3:.1f} ms")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
     for name, (p_params, p_gmac) in paper.items():

@@ -938,7 +938,10 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
     steps = getattr(config, "pose_refine_steps", 0)
     if steps:
         starts = getattr(config, "pose_refine_starts", 0)
+        grid = getattr(config, "pose_refine_grid", 0)
         restarts = f", restarted from {starts} directions" if starts else ""
+        restarts += (f", {'and ' if starts else 'restarted '}from the {grid} best planar motions"
+                     f" of {nas3r.GRID_SIZE}" if grid else "")
         metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
                                 f"adjustment in the model{restarts} (pose_refine_steps; no "
                                 f"ground truth)")
@@ -1087,9 +1090,12 @@ def parse_args(argv=None):
     p.add_argument("--pose-refine-starts", type=int,
                    help="restart directions of that refinement (0, 6, 14 or 26: "
                    "nas3r.start_directions); default: the checkpoint's")
+    p.add_argument("--pose-refine-grid", type=int,
+                   help="best planar motions (yaw x heading, nas3r.planar_grid) of each view that "
+                   "also start that refinement (0: none); default: the checkpoint's")
     p.add_argument("--pose-refine-survivors", type=int,
                    help="starts each camera group takes through the refinement's fine half "
-                   "(1 + starts: every start); default: the checkpoint's")
+                   "(1 + starts + grid: every start); default: the checkpoint's")
     g = p.add_argument_group("data")
     g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
                    "instant-ngp, LLFF); default: the checkpoint's training data")
@@ -1122,7 +1128,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_survivors")
+    names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_grid",
+             "pose_refine_survivors")
     changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"

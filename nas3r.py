@@ -56,9 +56,11 @@ per-plane logits: depth then comes from matching, as in MVS networks, and the ma
 reaches the cameras. pose_refine_steps > 0 refines the predicted cameras in eval mode by
 photometric bundle adjustment against view 0 (refine_poses): normalised gradient descent on the
 plane sweep's matching score (match_cost); the tiny preset takes 40 steps, since its camera head
-alone did not beat the pose prior on new rooms (README), and restarts their first half from the 6
-axis directions of the translation (pose_refine_starts, start_directions), since a descent stays
-in the basin it starts in. translation_scale multiplies the translations.
+alone did not beat the pose prior on new rooms (README), and, since a descent stays in the basin
+it starts in, starts them also from the 16 best of 408 planar motions of each view (yaw x
+heading, pose_refine_grid, planar_grid), scored before the descent; pose_refine_starts restarts
+them from the axis directions of the translation instead (start_directions). translation_scale
+multiplies the translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -89,6 +91,11 @@ SWEEP_TEMPERATURE = 0.02  # softmax temperature over a plane sweep's costs (swee
 # entries) refine_poses restarts the translations from: the axes, and the diagonals, all of them
 START_NONZERO = {0: (), 6: (1,), 14: (1, 3), 26: (1, 2, 3)}
 START_COUNTS = tuple(START_NONZERO)
+# pose_refine_grid -> the planar motions refine_poses scores before its descent (planar_grid): yaw
+# offsets in +-24 deg (17, every 3 deg: a 15-frame gap of the procedural walks turns up to about
+# 20) times 24 headings of the translation (every 15 deg)
+GRID_YAW_DEG, GRID_YAWS, GRID_HEADINGS = 24.0, 17, 24
+GRID_SIZE = GRID_YAWS * GRID_HEADINGS
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -167,9 +174,13 @@ class NAS3RConfig:
     #                                  (1/4-resolution) half from this many more translation
     #                                  directions (6, 14 or 26, start_directions) and go on from
     #                                  the best starts; 0: the head's cameras only
-    pose_refine_survivors: int = 2   # with pose_refine_starts: how many of the starts (the best
-    #                                  at the switch) each view group takes through the
+    pose_refine_survivors: int = 2   # with pose_refine_starts or _grid: how many of the starts
+    #                                  (the best at the switch) each view group takes through the
     #                                  1/2-resolution half; the best result of those is kept
+    pose_refine_grid: int = 0        # with pose_refine_steps > 0: also start from this many of
+    #                                  the best planar motions of each view (yaw x heading,
+    #                                  planar_grid), scored at 1/4 resolution before the descent;
+    #                                  0: none
     depth_sweep: int = 0             # > 0: depth from a plane sweep of this many inverse-depth
     #                                  planes in [near, far] between the context views, warped
     #                                  with the predicted cameras (plane_sweep_cost): depth =
@@ -220,6 +231,9 @@ class NAS3RConfig:
         if self.pose_refine_survivors < 1:
             raise ValueError(f"pose_refine_survivors: expected >= 1, "
                              f"got {self.pose_refine_survivors}")
+        if not 0 <= self.pose_refine_grid <= GRID_SIZE:
+            raise ValueError(f"pose_refine_grid: expected 0..{GRID_SIZE} (the grid's size), "
+                             f"got {self.pose_refine_grid}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
             raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, "
                              f"got {self.depth_sweep}")
@@ -244,11 +258,13 @@ PRESETS = {
     # with the true poses as supervision; and a fixed context baseline, without which depth
     # collapsed onto its near bound (README, "What the tiny scale needs"); and, at evaluation,
     # 40 steps of photometric bundle adjustment of the predicted cameras (refine_poses), which the
-    # camera head alone did not learn to replace, restarted from the 6 axis directions with 2
-    # survivors (the head's translation direction is often in the wrong basin: README).
+    # camera head alone did not learn to replace, started also from the 16 best planar motions
+    # of each view with 2 survivors (the head predicts about the identity rotation whatever the
+    # turn, and a descent stays in the basin it starts in: README; the 6 axis restarts,
+    # pose_refine_starts=6, were the preset before and did worse beside the grid).
     # --correlation_radius 0 --context_baseline 0 --pose_refine_steps 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
-                        context_baseline=0.5, pose_refine_steps=40, pose_refine_starts=6,
+                        context_baseline=0.5, pose_refine_steps=40, pose_refine_grid=16,
                         pose_refine_survivors=2),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
@@ -1059,8 +1075,25 @@ def start_directions(n, like):
     return F.normalize(grid[torch.isin(nonzero, counts)], dim=-1).to(like)  # (n, 3)
 
 
+def planar_grid(c2w, dist, yaw_deg=GRID_YAW_DEG, n_yaw=GRID_YAWS, n_heading=GRID_HEADINGS):
+    """The planar motions of a walking camera, from which refine_poses(grid=k) picks starts: every
+    view's rotation turned about its own y axis by one of n_yaw yaws in [-yaw_deg, yaw_deg], and
+    its translation, length kept, turned to one of n_heading headings on view 0's horizontal
+    (x-z) circle, t = dist (sin h, 0, cos h). c2w (B, V, 4, 4) relative to view 0, dist
+    (B, V - 1, 1) -> (B, G, V - 1, 4, 4), G = n_yaw n_heading (yaw-major) for views 1 .. V - 1."""
+    like = dict(dtype=c2w.dtype, device=c2w.device)
+    yaw = torch.deg2rad(torch.linspace(-yaw_deg, yaw_deg, n_yaw, **like))  # (n_yaw,)
+    heading = torch.arange(n_heading, **like) * (2 * math.pi / n_heading)  # (n_heading,)
+    yaw, heading = (x.flatten() for x in torch.meshgrid(yaw, heading, indexing="ij"))  # (G,) each
+    cos, sin, zero, one = yaw.cos(), yaw.sin(), torch.zeros_like(yaw), torch.ones_like(yaw)
+    turn = torch.stack([cos, zero, sin, zero, one, zero, -sin, zero, cos], -1).unflatten(-1, (3, 3))
+    direction = torch.stack([heading.sin(), zero, heading.cos()], -1)  # (G, 3)
+    R = c2w[:, None, 1:, :3, :3] @ turn[None, :, None]  # (B, G, V - 1, 3, 3): R_v R_y(yaw)
+    return rigid(R, dist[:, None] * direction[None, :, None])
+
+
 def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_planes=16,
-                 rot_step=4.0, move_step=0.3, starts=0, survivors=2):
+                 rot_step=4.0, move_step=0.3, starts=0, survivors=2, grid=0):
     """Photometric bundle adjustment of the predicted cameras, a few steps inside the forward
     pass. Every view but view 0 gets a rotation increment w (R <- R q(w), q the unit quaternion
     [1, w / 2], about exp(w) for small w) and a translation increment, chosen by normalised
@@ -1088,8 +1121,17 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     best candidate of all. With survivors = 1 + starts this is exactly the best of separate
     runs from each start.
 
+    Grid (grid = k > 0): the descents still begin near where they start, and the head's rotation
+    is about the identity whatever the turn. So before the descent every view scores each of the
+    planar_grid motions (yaw about its own y axis x heading of its translation; G = 408) by its
+    match_cost at 1/4 resolution (the context views of a scene together: view 1 answers for view
+    0's term too), and its k best join the starts as k more copies (copy j holds each view's j-th
+    best), before the survivors are chosen: a coarse exhaustive search, then the local one.
+
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
+    if not 0 <= grid <= GRID_SIZE:
+        raise ValueError(f"pose_refine_grid: expected 0..{GRID_SIZE} (the grid's size), got {grid}")
     B, V = c2w.shape[:2]
     images, K, c2w = images.detach(), K.detach(), c2w.detach()
     dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True).clamp_min(1e-2)  # (B, V - 1, 1)
@@ -1153,10 +1195,29 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
         best_terms = torch.where(better, terms, best_terms)
         best_score = torch.minimum(score, best_score)
 
+    def grid_starts(k):  # -> (B, k, V, 4, 4): copy j holds each view's j-th best planar motion
+        motions = planar_grid(c2w, dist)  # (B, G, V - 1, 4, 4)
+        view0 = c2w[:, None, :1]  # (B, 1, 1, 4, 4): I
+        chunk = max(1, 256 // B)  # scenes per sweep: bounds the (B n, V, D, h, w, 3) warp
+        score = []
+        for part in motions.split(chunk, dim=1):  # (B, n, V - 1, 4, 4)
+            n = part.shape[1]
+            c = torch.cat([view0.expand(-1, n, -1, -1, -1), part], 2).flatten(0, 1)  # (B n, V, ..)
+            zero = torch.zeros(B * n, V - 1, 3, dtype=c.dtype, device=c.device)
+            terms = sweep(4, apply(c, zero, zero), n).unflatten(0, (B, n))  # (B, n, V)
+            view_terms = terms[..., 1:].clone()  # (B, n, V - 1)
+            if n_context >= 2:  # view 0's term (against view 1) is the context group's too
+                view_terms[..., 0] += terms[..., 0]
+            score.append(view_terms)
+        order = torch.cat(score, 1).argsort(dim=1, stable=True)[:, :k]  # (B, k, V - 1)
+        return torch.cat([view0.expand(-1, k, -1, -1, -1), pick(motions, order)], 2)
+
     coarse, fine = range(steps // 2), range(steps // 2, steps)
-    S = 1 + starts
-    base = c2w[:, None].repeat(1, S, 1, 1, 1)  # (B, S, V, 4, 4): start 0 is the head's cameras
+    S = 1 + starts + grid
+    base = c2w[:, None].repeat(1, 1 + starts, 1, 1, 1)  # (B, 1 + starts, V, 4, 4): the head's
     base[:, 1:, 1:, :3, 3] = dist[:, None] * start_directions(starts, c2w)[None, :, None]
+    if grid:
+        base = torch.cat([base, grid_starts(grid)], 1)  # (B, S, V, 4, 4)
     base = base.flatten(0, 1)  # (B S, V, 4, 4), the starts of a scene side by side
     w = torch.zeros(B * S, V - 1, 3, dtype=c2w.dtype, device=c2w.device)  # increments, start 0
     t = torch.zeros_like(w)
@@ -1318,7 +1379,8 @@ class NAS3R(nn.Module):
             c2w = refine_poses(images, intrinsics, c2w, n_context, c.near, c.far,
                                c.pose_refine_steps, baseline=c.context_baseline,
                                starts=c.pose_refine_starts,
-                               survivors=c.pose_refine_survivors)[0]
+                               survivors=c.pose_refine_survivors,
+                               grid=c.pose_refine_grid)[0]
         return c2w, intrinsics
 
     def centres(self, hooks, grid, images, K, c2w):

@@ -532,13 +532,14 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
 def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
     that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras, and
-    --pose-refine-starts / --pose-refine-survivors with its restarts (which move them again); a
-    procedural split other than test / val is refused."""
+    --pose-refine-starts / --pose-refine-survivors with its restarts and --pose-refine-grid with
+    its grid starts (which move them again); a procedural split other than test / val is
+    refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
             "--prior-scenes", "6", "--n-figures", "0"]
     ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
     ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
-                    "--out", str(tmp_path / "ba")])
+                    "--pose-refine-grid", "0", "--out", str(tmp_path / "ba")])
     plain, ba = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("plain", "ba"))
     assert [r["name"] for r in plain["scenes"]] == ["val-000000000", "val-000000001"]
     assert not any("bundle adjustment" in n for n in plain["notes"])
@@ -548,15 +549,23 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     assert ba["baseline"] == plain["baseline"]  # the baselines do not depend on the model
     for survivors in ("1", "7"):
         ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "6",
-                        "--pose-refine-survivors", survivors, "--out", str(tmp_path / survivors)])
-    one, every = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("1", "7"))
+                        "--pose-refine-grid", "0", "--pose-refine-survivors", survivors,
+                        "--out", str(tmp_path / survivors)])
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
+                    "--pose-refine-grid", "8", "--out", str(tmp_path / "grid")])
+    one, every, grid = (json.loads((tmp_path / d / "metrics.json").read_text())
+                        for d in ("1", "7", "grid"))
     assert any("restarted from 6 directions" in n for n in one["notes"])
+    assert any("restarted from the 8 best planar motions of 408" in n for n in grid["notes"])
     assert not any("restarted" in n for n in ba["notes"])
     assert one["scenes"][0]["model"]["rot"] != ba["scenes"][0]["model"]["rot"]
     cams = lambda m: [(r["model"]["rot"], r["model"]["trans"]) for r in m["scenes"]]
     assert cams(one) != cams(every)  # 1 survivor or all 7 go through the fine half
+    assert cams(grid) != cams(ba)
     with pytest.raises(ValueError, match="pose_refine_survivors"):
         ev.main(args + ["--pose-refine-survivors", "0", "--out", str(tmp_path / "x")])
+    with pytest.raises(ValueError, match="pose_refine_grid"):
+        ev.main(args + ["--pose-refine-grid", "409", "--out", str(tmp_path / "x")])
     model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), pose_refine_steps=7)
     assert model.config.pose_refine_steps == 7
     with pytest.raises(ValueError, match="--split"):

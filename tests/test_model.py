@@ -21,7 +21,8 @@ from nas3r import (IDENTITY_FOV, IMAGENET_MEAN, IMAGENET_STD, PRESETS, SH_C0, NA
                    count_gmacs, count_params, intrinsics_from_fov, lift_depth, relative_c2w,
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
                    correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
-                   sweep_depth, sweep_planes, refine_poses, match_cost, start_directions)
+                   sweep_depth, sweep_planes, refine_poses, match_cost, start_directions,
+                   planar_grid, GRID_SIZE, downsample_view)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -85,13 +86,15 @@ def pixel_centres(h, w, dtype=torch.float64):
 @pytest.mark.parametrize("n_context", [1, 2])
 @pytest.mark.parametrize("radius,symmetric,sweep,refine", [
     (0, False, 0, 0), (4, False, 0, 0), (4, True, 0, 0), (0, False, 6, 0), (4, True, 6, 0),
-    (0, False, 0, 3), (4, True, 6, 3)])
+    (0, False, 0, 3), (4, True, 6, 3), (0, False, 0, (3, 4))])
 def test_context_outputs_ignore_target_images(arch, n_context, radius, symmetric, sweep, refine):
     # radius 4: the correlation tokens read view 0 too; symmetric: and view 0 reads view 1;
     # sweep: the plane sweep reads the context views with their predicted cameras; refine: the
-    # cameras' bundle adjustment, where the targets are adjusted too
+    # cameras' bundle adjustment, where the targets are adjusted too ((steps, grid): with the
+    # grid's starts, where every view scores its motions)
+    refine, grid = refine if isinstance(refine, tuple) else (refine, 0)
     model = make_model(arch, correlation_radius=radius, correlation_symmetric=symmetric,
-                       depth_sweep=sweep, pose_refine_steps=refine,
+                       depth_sweep=sweep, pose_refine_steps=refine, pose_refine_grid=grid,
                        context_baseline=0.5 if refine and n_context > 1 else 0.0).eval()
     x = images(V=4)
     y = x.clone()
@@ -374,6 +377,27 @@ def test_start_directions_are_the_cube_grid():
         start_directions(8, torch.zeros(()))
 
 
+def test_planar_grid_is_every_yaw_with_every_heading():
+    """planar_grid: candidate (i, j) of view v is [R_v R_y(yaw_i) | dist_v (sin h_j, 0, cos h_j)],
+    built here from quaternions: 17 yaws every 3 deg in [-24, 24] deg, 24 headings every 15 deg."""
+    c2w = random_cameras(2, 3, seed=5, dtype=torch.float64)[0]
+    dist = torch.rand(2, 2, 1, dtype=torch.float64) + 0.5
+    grid = planar_grid(c2w, dist)
+    assert grid.shape == (2, GRID_SIZE, 2, 4, 4) and GRID_SIZE == 17 * 24
+    for i, yaw in ((0, -24.0), (5, -9.0), (8, 0.0), (16, 24.0)):
+        for j, heading in ((0, 0.0), (7, 105.0), (23, 345.0)):
+            a, h = math.radians(yaw), math.radians(heading)
+            R_y = render.quat_to_rotmat(torch.tensor([math.cos(a / 2), 0, math.sin(a / 2), 0],
+                                                     dtype=torch.float64))
+            for b in range(2):
+                for v in range(2):
+                    expected = torch.eye(4, dtype=torch.float64)
+                    expected[:3, :3] = c2w[b, v + 1, :3, :3] @ R_y
+                    expected[:3, 3] = dist[b, v] * torch.tensor([math.sin(h), 0, math.cos(h)],
+                                                                dtype=torch.float64)
+                    assert torch.allclose(grid[b, 24 * i + j, v], expected, atol=1e-12)
+
+
 @pytest.mark.parametrize("seed", [0, 4])
 def test_pose_refinement_restarts_recover_a_wrong_translation_direction(seed):
     """From the truth with the translation turned by 120 deg, plain refinement stays in the wrong
@@ -422,6 +446,65 @@ def test_pose_refinement_restarts_equal_the_best_of_separate_runs():
     assert gap.max() < 1e-4
 
 
+def test_pose_refinement_grid_starts_are_the_best_planar_motions():
+    """With no descent (steps 0), refine_poses(grid=k) returns, group by group, the better (at
+    1/2 resolution) of the head's cameras and the k planar_grid motions whose match is best at
+    1/4 resolution: checked against a loop over all 408 motions with plane_sweep_cost."""
+    x = images(B=2, V=3, h=32, w=32)
+    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 3, 3, 3)
+    c2w = random_cameras(2, 3, seed=3, dtype=torch.float32)[0]
+    c2w[:, 0] = torch.eye(4)
+    c2w[..., :3, :3] = torch.eye(3)
+    c2w[..., :3, 3] *= 0.2
+    planes = sweep_planes(0.5, 10.0, 16, x)
+    dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True)
+    motions = planar_grid(c2w, dist)  # (B, G, 2, 4, 4)
+
+    def terms(c, f, b=slice(None)):  # c (b, V, 4, 4) of scenes b -> match terms (b, V) at 1/f
+        small, K_f = downsample_view(x[b], K[b], f)
+        return match_cost(plane_sweep_cost(small, K_f, c, planes))
+
+    def with_views(views, b=slice(None)):  # views (b, 2, 4, 4): views 1, 2 -> (b, V, 4, 4)
+        return torch.cat([c2w[b, :1], views], 1)
+
+    score = torch.stack([terms(with_views(motions[:, g]), 4) for g in range(GRID_SIZE)], 1)
+    score[..., 1] += score[..., 0]  # view 1 answers for the context group's term of view 0
+    for k in (1, 3):
+        order = score[..., 1:].argsort(1)[:, :k]  # (B, k, 2): each view's k best motions
+        expected = c2w.clone()
+        for b in range(2):
+            one = slice(b, b + 1)
+            for v in (1, 2):
+                candidates = [c2w[one]] + [with_views(motions[one, g], one) for g in
+                                           order[b, :, v - 1].tolist()]
+                cost = torch.stack([terms(c, 2, one)[0] for c in candidates])  # (1 + k, V)
+                group = cost[:, :2].sum(1) if v == 1 else cost[:, v]
+                expected[b, v] = candidates[int(group.argmin())][0, v]
+        got = refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=k, survivors=1 + k)[0]
+        assert torch.allclose(got, expected, atol=1e-5), k
+        assert (got[:, 1:] - c2w[:, 1:]).abs().max() > 0.1  # a grid motion won: teeth
+    with pytest.raises(ValueError, match="pose_refine_grid"):
+        refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=GRID_SIZE + 1)
+
+
+def test_pose_refinement_grid_finds_a_pose_the_descent_misses():
+    """The camera head's failure on new rooms: identity rotation and a translation direction
+    40 deg off. On this room pair plain refinement and the 6 restarts stay > 25 deg off in
+    translation; with the 8 best grid motions as starts it lands within 5 deg and 10 deg."""
+    normed, K, truth = room_pair(3)
+    start = truth.clone()
+    start[:, 1, :3, :3] = torch.eye(3)
+    start = turned(start, 0.0, 40.0)
+    plain = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5)
+    restarted = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5, starts=6)
+    grid = refine_poses(normed, K, start, 2, 0.5, 10.0, 10, baseline=0.5, grid=8)
+    assert pose_error_deg(plain[0], truth)[1] > 25 and pose_error_deg(restarted[0], truth)[1] > 25
+    rot, trans = pose_error_deg(grid[0], truth)
+    assert rot < 5 and trans < 10, (rot, trans)
+    assert grid[2].sum() < plain[2].sum()
+    assert torch.allclose(grid[0][:, 1, :3, 3].norm(dim=-1), torch.tensor(0.5), atol=1e-4)
+
+
 def test_pose_refinement_is_wired_in_eval_mode_only():
     """pose_refine_steps: in eval mode the model's cameras are refine_poses of the head's
     cameras (everything else unchanged); in training mode they are the head's."""
@@ -443,6 +526,11 @@ def test_pose_refinement_is_wired_in_eval_mode_only():
         expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
                                 starts=6, survivors=2)[0]
         assert torch.allclose(restarted(x, 2).c2w, expected, atol=1e-5)
+    gridded = make_model(context_baseline=0.5, pose_refine_steps=4, pose_refine_grid=3).eval()
+    with torch.no_grad():
+        expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
+                                grid=3)[0]
+        assert torch.allclose(gridded(x, 2).c2w, expected, atol=1e-5)
     assert (expected - out.c2w).abs().max() > 1e-4  # the restarts moved the cameras again
 
 
@@ -803,6 +891,8 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(pose_refine_steps=4, pose_refine_starts=5), "pose_refine_starts"),
     (dict(pose_refine_steps=4, pose_refine_starts=6, pose_refine_survivors=0),
      "pose_refine_survivors"),
+    (dict(pose_refine_steps=4, pose_refine_grid=-1), "pose_refine_grid"),
+    (dict(pose_refine_steps=4, pose_refine_grid=409), "pose_refine_grid"),
     (dict(depth_sweep=1), "depth_sweep"),
     (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])

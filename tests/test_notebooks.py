@@ -53,7 +53,8 @@ def check_gaussian_splatting(nb, text):
 def check_bundle_adjustment(nb, text):
     assert "share below 2 deg" in text and "transl. direction err" in text
     assert re.search(r"restarts: within 20 deg on \d+ of 2 pairs", text), text[-2000:]
-    assert n_images(nb) >= 7
+    assert re.search(r"grid: within 20 deg on \d+ of 2 pairs", text), text[-2000:]
+    assert n_images(nb) >= 8
 
 
 def check_training(nb, text):
