@@ -12,9 +12,10 @@ Sections
                    view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
                    CPU peer benchmark, so the numbers compare).
   model            the tiny preset's forward + backward at B = 4, V = 3, 64^2 (and the plain
-                   model's), its evaluation-mode forward with the pose refinement and its
-                   restarts, without the restarts and without either, and the parameters and
-                   2-view GMac of the full-scale presets beside the paper's numbers.
+                   model's), its evaluation-mode forward with the preset's pose refinement (grid
+                   search), with the 6 restarts instead, with neither and without the refinement,
+                   and the parameters and 2-view GMac of the full-scale presets beside the
+                   paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
                    N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
                    overlapping, lifted from two context views' depth maps), 64^2, SH degree 0 and 1.
@@ -194,9 +195,9 @@ def bench_training_render(args):
 def bench_model(args):
     """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
     its measures (cost volume, context baseline, pose refinement); its evaluation-mode forward
-    with the pose refinement and its restarts, without the restarts and without either; and the
-    full-scale presets' parameters and 2-view GMac beside the paper's Tab. "Inference
-    efficiency"."""
+    with the preset's pose refinement (grid search), with the 6 restarts instead, with neither and
+    without the refinement; and the full-scale presets' parameters and 2-view GMac beside the
+    paper's Tab. "Inference efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)

@@ -33,13 +33,13 @@ transforms.json.
     python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
     python eval.py --ckpt runs/tiny/ckpt.pt --split val           # train.py's validation scenes
     python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-steps 0 # without the refinement
-    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-starts 0 # ... or without its restarts
+    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-grid 0  # ... or without its grid search
     python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
     python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
 
 The first writes RUN/eval/metrics.json, a table per gap and pictures of 4 scenes; for the tiny
 preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU before the pose
-refinement, whose 40 steps and restarts add to it (README, "What to expect").
+refinement, whose 40 steps and grid search add to it (README, "What to expect").
 
 Shapes and camera conventions (B, V, Vc, Vt, N, M, H, W; OpenCV c2w; K in pixels; wxyz
 quaternions; z-depth) are those written once in render.py's docstring.
@@ -939,9 +939,9 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
     if steps:
         starts = getattr(config, "pose_refine_starts", 0)
         grid = getattr(config, "pose_refine_grid", 0)
-        restarts = f", restarted from {starts} directions" if starts else ""
-        restarts += (f", {'and ' if starts else 'restarted '}from the {grid} best planar motions"
-                     f" of {nas3r.GRID_SIZE}" if grid else "")
+        froms = ([f"{starts} directions"] if starts else []) + (
+            [f"the {grid} best planar motions of {nas3r.GRID_SIZE}"] if grid else [])
+        restarts = f", restarted from {' and '.join(froms)}" if froms else ""
         metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
                                 f"adjustment in the model{restarts} (pose_refine_steps; no "
                                 f"ground truth)")

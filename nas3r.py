@@ -92,8 +92,9 @@ SWEEP_TEMPERATURE = 0.02  # softmax temperature over a plane sweep's costs (swee
 START_NONZERO = {0: (), 6: (1,), 14: (1, 3), 26: (1, 2, 3)}
 START_COUNTS = tuple(START_NONZERO)
 # pose_refine_grid -> the planar motions refine_poses scores before its descent (planar_grid): yaw
-# offsets in +-24 deg (17, every 3 deg: a 15-frame gap of the procedural walks turns up to about
-# 20) times 24 headings of the translation (every 15 deg)
+# offsets in +-24 deg (17, every 3 deg: over a 15-frame gap the procedural walks turn by up to
+# 18 deg, data.ProceduralConfig.yaw_rate, plus a 4 deg wobble) times 24 headings of the
+# translation (every 15 deg)
 GRID_YAW_DEG, GRID_YAWS, GRID_HEADINGS = 24.0, 17, 24
 GRID_SIZE = GRID_YAWS * GRID_HEADINGS
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
@@ -1116,7 +1117,7 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     and the head's translation direction is often in the wrong one. So the 1/4-resolution half
     also runs from `starts` more starts, each the head's cameras with every view's translation
     turned to one direction d of the cube grid (length kept: t_v <- |t_v| d), all in one batch
-    (B (1 + starts) scenes, each start a candidate too); at the switch to 1/2 resolution each
+    (B S scenes, S = 1 + starts + grid, each start a candidate too); at the switch to 1/2 resolution each
     group goes on from the `survivors` starts whose iterates match best there, and keeps the
     best candidate of all. With survivors = 1 + starts this is exactly the best of separate
     runs from each start.
@@ -1126,7 +1127,9 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     planar_grid motions (yaw about its own y axis x heading of its translation; G = 408) by its
     match_cost at 1/4 resolution (the context views of a scene together: view 1 answers for view
     0's term too), and its k best join the starts as k more copies (copy j holds each view's j-th
-    best), before the survivors are chosen: a coarse exhaustive search, then the local one.
+    best), before the survivors are chosen: a coarse exhaustive search, then the local one, as a
+    direct tracker tries a set of fixed motions when its first guess fails (DSO's small-rotation
+    hypotheses, Engel et al. 2018).
 
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
@@ -1203,8 +1206,8 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
         for part in motions.split(chunk, dim=1):  # (B, n, V - 1, 4, 4)
             n = part.shape[1]
             c = torch.cat([view0.expand(-1, n, -1, -1, -1), part], 2).flatten(0, 1)  # (B n, V, ..)
-            zero = torch.zeros(B * n, V - 1, 3, dtype=c.dtype, device=c.device)
-            terms = sweep(4, apply(c, zero, zero), n).unflatten(0, (B, n))  # (B, n, V)
+            zero = torch.zeros(B * n, V - 1, 3, dtype=c.dtype, device=c.device)  # no increment:
+            terms = sweep(4, apply(c, zero, zero), n).unflatten(0, (B, n))  # renormalised; (B, n, V)
             view_terms = terms[..., 1:].clone()  # (B, n, V - 1)
             if n_context >= 2:  # view 0's term (against view 1) is the context group's too
                 view_terms[..., 0] += terms[..., 0]

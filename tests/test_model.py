@@ -344,15 +344,22 @@ def test_pose_refinement_moves_a_perturbed_pose_towards_the_truth(seed):
     assert torch.equal(refined[:, 0], torch.eye(4)[None])
 
 
+def overlapping_views(V):
+    """Two scenes of V random 32 x 32 images, K (2, V, 3, 3) with focal 30, and c2w (2, V, 4, 4)
+    relative to view 0: identity rotations (so the views overlap) and short random translations."""
+    x = images(B=2, V=V, h=32, w=32)
+    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, V, 3, 3)
+    c2w = random_cameras(2, V, seed=3, dtype=torch.float32)[0]
+    c2w[:, 0] = torch.eye(4)
+    c2w[..., :3, :3] = torch.eye(3)
+    c2w[..., :3, 3] *= 0.2
+    return x, K, c2w
+
+
 def test_pose_refinement_never_matches_worse_and_adjusts_groups_apart():
     """On random images each group (the context views; each target) keeps an iterate at least
     as good as its start; and the context result does not change when the targets do."""
-    x = images(B=2, V=4, h=32, w=32)
-    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 4, 3, 3)
-    c2w = random_cameras(2, 4, seed=3, dtype=torch.float32)[0]
-    c2w[:, 0] = torch.eye(4)
-    c2w[..., :3, :3] = torch.eye(3)  # near-identity rotations so the views overlap
-    c2w[..., :3, 3] *= 0.2
+    x, K, c2w = overlapping_views(V=4)
     refined, first, last = refine_poses(x, K, c2w, 2, 0.5, 10.0, 6)
     assert (last[:, :2].sum(1) <= first[:, :2].sum(1) + 1e-6).all()
     assert (last[:, 2:] <= first[:, 2:] + 1e-6).all()
@@ -419,12 +426,7 @@ def test_pose_refinement_restarts_equal_the_best_of_separate_runs():
     """With every start surviving, refine_poses(starts=6) is, group by group, the best of 7
     plain runs: from the head's cameras and from each with every translation turned to one axis
     (length kept); with 2 survivors each group's result is one of those 7 runs' results."""
-    x = images(B=2, V=4, h=32, w=32)
-    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 4, 3, 3)
-    c2w = random_cameras(2, 4, seed=3, dtype=torch.float32)[0]
-    c2w[:, 0] = torch.eye(4)
-    c2w[..., :3, :3] = torch.eye(3)
-    c2w[..., :3, 3] *= 0.2
+    x, K, c2w = overlapping_views(V=4)
     starts = [c2w]
     for d in torch.eye(3).repeat_interleave(2, 0) * torch.tensor([1.0, -1.0]).repeat(3)[:, None]:
         s = c2w.clone()
@@ -450,12 +452,7 @@ def test_pose_refinement_grid_starts_are_the_best_planar_motions():
     """With no descent (steps 0), refine_poses(grid=k) returns, group by group, the better (at
     1/2 resolution) of the head's cameras and the k planar_grid motions whose match is best at
     1/4 resolution: checked against a loop over all 408 motions with plane_sweep_cost."""
-    x = images(B=2, V=3, h=32, w=32)
-    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(2, 3, 3, 3)
-    c2w = random_cameras(2, 3, seed=3, dtype=torch.float32)[0]
-    c2w[:, 0] = torch.eye(4)
-    c2w[..., :3, :3] = torch.eye(3)
-    c2w[..., :3, 3] *= 0.2
+    x, K, c2w = overlapping_views(V=3)
     planes = sweep_planes(0.5, 10.0, 16, x)
     dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True)
     motions = planar_grid(c2w, dist)  # (B, G, 2, 4, 4)
