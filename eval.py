@@ -942,9 +942,11 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
         froms = ([f"{starts} directions"] if starts else []) + (
             [f"the {grid} best planar motions of {nas3r.GRID_SIZE}"] if grid else [])
         restarts = f", restarted from {' and '.join(froms)}" if froms else ""
+        judged = (", the result judged at full resolution in colour"
+                  if getattr(config, "pose_refine_judge", False) else "")
         metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
-                                f"adjustment in the model{restarts} (pose_refine_steps; no "
-                                f"ground truth)")
+                                f"adjustment in the model{restarts}{judged} (pose_refine_steps; "
+                                f"no ground truth)")
     metrics["scenes"] = records
     return metrics
 
@@ -1096,6 +1098,10 @@ def parse_args(argv=None):
     p.add_argument("--pose-refine-survivors", type=int,
                    help="starts each camera group takes through the refinement's fine half "
                    "(1 + starts + grid: every start); default: the checkpoint's")
+    p.add_argument("--pose-refine-judge", choices=("true", "false"),
+                   help="judge the refinement's candidates at full resolution in colour "
+                   "(nas3r.judge_terms) instead of by the descent's own score; default: the "
+                   "checkpoint's")
     g = p.add_argument_group("data")
     g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
                    "instant-ngp, LLFF); default: the checkpoint's training data")
@@ -1131,6 +1137,8 @@ def main(argv=None):
     names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_grid",
              "pose_refine_survivors")
     changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    if args.pose_refine_judge is not None:
+        changes["pose_refine_judge"] = args.pose_refine_judge == "true"
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)

@@ -58,9 +58,10 @@ photometric bundle adjustment against view 0 (refine_poses): normalised gradient
 plane sweep's matching score (match_cost); the tiny preset takes 40 steps, since its camera head
 alone did not beat the pose prior on new rooms (README), and, since a descent stays in the basin
 it starts in, starts them also from the 16 best of 408 planar motions of each view (yaw x
-heading, pose_refine_grid, planar_grid), scored before the descent; pose_refine_starts restarts
-them from the axis directions of the translation instead (start_directions). translation_scale
-multiplies the translations.
+heading, pose_refine_grid, planar_grid), scored before the descent, and judges the candidates at
+the end at full resolution in colour (pose_refine_judge, judge_terms); pose_refine_starts
+restarts them from the axis directions of the translation instead (start_directions).
+translation_scale multiplies the translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -97,6 +98,11 @@ START_COUNTS = tuple(START_NONZERO)
 # translation (every 15 deg)
 GRID_YAW_DEG, GRID_YAWS, GRID_HEADINGS = 24.0, 17, 24
 GRID_SIZE = GRID_YAWS * GRID_HEADINGS
+# pose_refine_judge -> how refine_poses re-judges its candidates at the end (judge_terms): full
+# resolution, each colour channel locally normalised and swept on its own, a 9 x 9 window, 32
+# planes (chosen on 100 validation pairs among about 30 settings of resolution, window, planes,
+# colour and score: README)
+JUDGE_WINDOW, JUDGE_PLANES = 9, 32
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -178,6 +184,10 @@ class NAS3RConfig:
     pose_refine_survivors: int = 2   # with pose_refine_starts or _grid: how many of the starts
     #                                  (the best at the switch) each view group takes through the
     #                                  1/2-resolution half; the best result of those is kept
+    pose_refine_judge: bool = False  # with pose_refine_steps > 0: choose each group's result
+    #                                  among its candidates (the head's cameras, the best iterate,
+    #                                  every survivor's last) by judge_terms (full resolution,
+    #                                  colour) instead of the descent's own 1/2-resolution score
     pose_refine_grid: int = 0        # with pose_refine_steps > 0: also start from this many of
     #                                  the best planar motions of each view (yaw x heading,
     #                                  planar_grid), scored at 1/4 resolution before the descent;
@@ -235,6 +245,9 @@ class NAS3RConfig:
         if not 0 <= self.pose_refine_grid <= GRID_SIZE:
             raise ValueError(f"pose_refine_grid: expected 0..{GRID_SIZE} (the grid's size), "
                              f"got {self.pose_refine_grid}")
+        if not isinstance(self.pose_refine_judge, bool):
+            raise ValueError(f"pose_refine_judge: expected true or false, "
+                             f"got {self.pose_refine_judge!r}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
             raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, "
                              f"got {self.depth_sweep}")
@@ -260,13 +273,16 @@ PRESETS = {
     # collapsed onto its near bound (README, "What the tiny scale needs"); and, at evaluation,
     # 40 steps of photometric bundle adjustment of the predicted cameras (refine_poses), which the
     # camera head alone did not learn to replace, started also from the 16 best planar motions
-    # of each view with 2 survivors (the head predicts about the identity rotation whatever the
-    # turn, and a descent stays in the basin it starts in: README; the 6 axis restarts,
-    # pose_refine_starts=6, were the preset before and did worse beside the grid).
+    # of each view, every start surviving, the result judged at the end at full resolution in
+    # colour (the head predicts about the identity rotation whatever the turn, a descent stays
+    # in the basin it starts in, and the descent's own score often prefers a wrong candidate:
+    # README; the 6 axis restarts, pose_refine_starts=6, were the preset before and did worse
+    # beside the grid; 2 survivors without the judge were the grid's first preset and did worse
+    # on each of four trained models).
     # --correlation_radius 0 --context_baseline 0 --pose_refine_steps 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
                         context_baseline=0.5, pose_refine_steps=40, pose_refine_grid=16,
-                        pose_refine_survivors=2),
+                        pose_refine_survivors=1 + 16, pose_refine_judge=True),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -1054,6 +1070,19 @@ def match_cost(cost, temperature=SWEEP_TEMPERATURE):
     return 1 - (temperature * torch.logsumexp(cost / temperature, dim=2)).mean((-2, -1))
 
 
+def judge_terms(images, K, c2w, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW, near=0.5, far=10.0):
+    """refine_poses' final judge (pose_refine_judge): match_cost of plane sweeps at full
+    resolution, one per colour channel (each locally normalised on its own, so a red edge on a
+    green wall counts though its grey level is flat), averaged over the channels, with a
+    window x window box and n_planes planes in [near, far]. Finer, wider and in colour: it tells
+    apart poses that the descent's 1/2-resolution grey score ranks wrongly (README). images
+    (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
+    planes = sweep_planes(near, far, n_planes, images)
+    terms = [match_cost(plane_sweep_cost(images[:, :, i : i + 1], K, c2w, planes, window))
+             for i in range(images.shape[2])]  # per channel: local_normalise of one channel
+    return torch.stack(terms).mean(0)
+
+
 def downsample_view(images, K, factor):
     """Average-pool images (B, V, 3, H, W) by an integer factor and scale K (B, V, 3, 3) with
     them: with pixel centres at + 0.5, continuous pixel coordinates just divide by factor."""
@@ -1094,7 +1123,7 @@ def planar_grid(c2w, dist, yaw_deg=GRID_YAW_DEG, n_yaw=GRID_YAWS, n_heading=GRID
 
 
 def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_planes=16,
-                 rot_step=4.0, move_step=0.3, starts=0, survivors=2, grid=0):
+                 rot_step=4.0, move_step=0.3, starts=0, survivors=2, grid=0, judge=False):
     """Photometric bundle adjustment of the predicted cameras, a few steps inside the forward
     pass. Every view but view 0 gets a rotation increment w (R <- R q(w), q the unit quaternion
     [1, w / 2], about exp(w) for small w) and a translation increment, chosen by normalised
@@ -1130,6 +1159,12 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     best), before the survivors are chosen: a coarse exhaustive search, then the local one, as a
     direct tracker tries a set of fixed motions when its first guess fails (DSO's small-rotation
     hypotheses, Engel et al. 2018).
+
+    Judge (judge = True): the descent's score at 1/2 resolution ranks wrong poses first on many
+    pairs, though a better one is among the candidates (README). So at the end each group's
+    candidates, the head's cameras, its best iterate so far and every survivor's last iterate,
+    are judged again by judge_terms (full resolution, colour, wider window, more planes) and the
+    best by that judge is the result; the terms returned are then judge_terms' too.
 
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
@@ -1228,6 +1263,7 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     terms = sweep(2, c, S)  # (B S, V): candidates are judged at 1/2 resolution
     # the head's start is the first best; every other start is a candidate too
     best, first = c[::S], terms[::S]  # (B, V, 4, 4), (B, V)
+    head = best  # the head's cameras, renormalised: a candidate of the judge
     best_terms, best_score = first, scores(first)
     keep_better(c, terms)
     w, t = descend(base, w, t, coarse, 4, S)
@@ -1241,6 +1277,13 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     w, t = descend(base, w, t, fine, 2, copies=k, keep=keep_better)
     c = apply(base, w, t)
     keep_better(c, sweep(2, c, k))
+    if judge:  # candidates (B, k + 2, V, 4, 4): the head's, the best so far, each survivor's last
+        cands = torch.cat([head[:, None], best[:, None], c.unflatten(0, (B, k))], 1)
+        terms = torch.stack([judge_terms(images, K, cands[:, j], near=near, far=far)
+                             for j in range(k + 2)], 1)  # (B, k + 2, V), one candidate at a time
+        j = scores(terms.flatten(0, 1)).unflatten(0, (B, k + 2)).argmin(1, keepdim=True)
+        best, best_terms = pick(cands, j)[:, 0], pick(terms, j)[:, 0]  # (B, V, 4, 4), (B, V)
+        first = terms[:, 0]
     return best, first, best_terms
 
 
@@ -1383,7 +1426,7 @@ class NAS3R(nn.Module):
                                c.pose_refine_steps, baseline=c.context_baseline,
                                starts=c.pose_refine_starts,
                                survivors=c.pose_refine_survivors,
-                               grid=c.pose_refine_grid)[0]
+                               grid=c.pose_refine_grid, judge=c.pose_refine_judge)[0]
         return c2w, intrinsics
 
     def centres(self, hooks, grid, images, K, c2w):

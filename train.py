@@ -394,9 +394,10 @@ def smoothness_loss(depth, images):
 
 def refined_cameras(model, images, out, n_context, steps):
     """The head's cameras after `steps` steps of nas3r.refine_poses, as in eval mode but run
-    here in training (no gradient) and without its restarts or grid starts (pose_refine_starts,
-    pose_refine_grid: the distillation screens were measured before they existed, and they make
-    the eval-mode forward several times slower, README): images (B, V, 3, H, W) in [0, 1] -> c2w
+    here in training (no gradient) and without its restarts, grid starts or judge
+    (pose_refine_starts, pose_refine_grid, pose_refine_judge: the distillation screens were
+    measured before they existed, and they make the eval-mode forward several times slower,
+    README): images (B, V, 3, H, W) in [0, 1] -> c2w
     (B, V, 4, 4)."""
     net = unwrap(model)
     c = net.config

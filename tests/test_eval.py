@@ -532,9 +532,9 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
 def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
     that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras, and
-    --pose-refine-starts / --pose-refine-survivors with its restarts and --pose-refine-grid with
-    its grid starts (which move them again); a procedural split other than test / val is
-    refused."""
+    --pose-refine-starts / --pose-refine-survivors with its restarts, --pose-refine-grid with
+    its grid starts and --pose-refine-judge with its final judge (which move them again); a
+    procedural split other than test / val is refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
             "--prior-scenes", "6", "--n-figures", "0"]
     ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
@@ -562,6 +562,17 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     cams = lambda m: [(r["model"]["rot"], r["model"]["trans"]) for r in m["scenes"]]
     assert cams(one) != cams(every)  # 1 survivor or all 7 go through the fine half
     assert cams(grid) != cams(ba)
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
+                    "--pose-refine-grid", "8", "--pose-refine-survivors", "9",
+                    "--pose-refine-judge", "true", "--out", str(tmp_path / "judged")])
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
+                    "--pose-refine-grid", "8", "--pose-refine-survivors", "9",
+                    "--pose-refine-judge", "false", "--out", str(tmp_path / "unjudged")])
+    judged, unjudged = (json.loads((tmp_path / d / "metrics.json").read_text())
+                        for d in ("judged", "unjudged"))
+    assert any("judged at full resolution in colour" in n for n in judged["notes"])
+    assert not any("judged" in n for n in unjudged["notes"])
+    assert cams(judged) != cams(unjudged)
     with pytest.raises(ValueError, match="pose_refine_survivors"):
         ev.main(args + ["--pose-refine-survivors", "0", "--out", str(tmp_path / "x")])
     with pytest.raises(ValueError, match="pose_refine_grid"):

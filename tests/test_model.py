@@ -22,7 +22,8 @@ from nas3r import (IDENTITY_FOV, IMAGENET_MEAN, IMAGENET_STD, PRESETS, SH_C0, NA
                    rope_tables, rotation_from_6d, correlation_features, correlation_shifts,
                    correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
                    sweep_depth, sweep_planes, refine_poses, match_cost, start_directions,
-                   planar_grid, GRID_SIZE, downsample_view)
+                   planar_grid, GRID_SIZE, downsample_view, judge_terms, JUDGE_PLANES,
+                   JUDGE_WINDOW)
 
 H, W = 32, 48  # H != W on purpose
 MICRO = {
@@ -448,10 +449,12 @@ def test_pose_refinement_restarts_equal_the_best_of_separate_runs():
     assert gap.max() < 1e-4
 
 
-def test_pose_refinement_grid_starts_are_the_best_planar_motions():
+@pytest.mark.parametrize("judge", [False, True])
+def test_pose_refinement_grid_starts_are_the_best_planar_motions(judge):
     """With no descent (steps 0), refine_poses(grid=k) returns, group by group, the better (at
-    1/2 resolution) of the head's cameras and the k planar_grid motions whose match is best at
-    1/4 resolution: checked against a loop over all 408 motions with plane_sweep_cost."""
+    1/2 resolution, or by judge_terms with judge=True) of the head's cameras and the k
+    planar_grid motions whose match is best at 1/4 resolution: checked against a loop over all
+    408 motions with plane_sweep_cost."""
     x, K, c2w = overlapping_views(V=3)
     planes = sweep_planes(0.5, 10.0, 16, x)
     dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True)
@@ -474,14 +477,37 @@ def test_pose_refinement_grid_starts_are_the_best_planar_motions():
             for v in (1, 2):
                 candidates = [c2w[one]] + [with_views(motions[one, g], one) for g in
                                            order[b, :, v - 1].tolist()]
-                cost = torch.stack([terms(c, 2, one)[0] for c in candidates])  # (1 + k, V)
+                judged = (lambda c: judge_terms(x[one], K[one], c)) if judge else (
+                    lambda c: terms(c, 2, one))
+                cost = torch.stack([judged(c)[0] for c in candidates])  # (1 + k, V)
                 group = cost[:, :2].sum(1) if v == 1 else cost[:, v]
                 expected[b, v] = candidates[int(group.argmin())][0, v]
-        got = refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=k, survivors=1 + k)[0]
+        got = refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=k, survivors=1 + k, judge=judge)[0]
         assert torch.allclose(got, expected, atol=1e-5), k
+        if judge and k == 3:  # here the judge picks otherwise than the 1/2-resolution score
+            unjudged = refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=k, survivors=1 + k)[0]
+            assert (got - unjudged).abs().max() > 0.1
         assert (got[:, 1:] - c2w[:, 1:]).abs().max() > 0.1  # a grid motion won: teeth
     with pytest.raises(ValueError, match="pose_refine_grid"):
         refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=GRID_SIZE + 1)
+
+
+def test_judge_terms_is_the_mean_of_one_sweep_per_colour_channel():
+    """judge_terms: for a grey image (three equal channels) it is the grey plane sweep's
+    match_cost with JUDGE_PLANES planes and a JUDGE_WINDOW box; for a colour image, the mean of
+    the three channels' (each channel a grey image of its own); and it prefers the true cameras
+    of a room pair to the same with the translation turned by 60 deg."""
+    x, K, c2w = overlapping_views(V=3)
+    planes = sweep_planes(0.5, 10.0, JUDGE_PLANES, x)
+    sweep = lambda im: match_cost(plane_sweep_cost(im, K, c2w, planes, JUDGE_WINDOW))
+    grey = x[:, :, :1].expand(-1, -1, 3, -1, -1)
+    assert torch.allclose(judge_terms(grey, K, c2w), sweep(grey), atol=1e-6)
+    per_channel = [sweep(x[:, :, i : i + 1].expand(-1, -1, 3, -1, -1)) for i in range(3)]
+    assert torch.allclose(judge_terms(x, K, c2w), sum(per_channel) / 3, atol=1e-6)
+    assert not torch.allclose(judge_terms(x, K, c2w), sweep(x), atol=1e-3)  # not the grey one
+    normed, K, truth = room_pair(0)
+    wrong = judge_terms(normed, K, turned(truth, 0.0, 60.0))
+    assert judge_terms(normed, K, truth).sum() < wrong.sum()
 
 
 def test_pose_refinement_grid_finds_a_pose_the_descent_misses():
@@ -528,6 +554,12 @@ def test_pose_refinement_is_wired_in_eval_mode_only():
         expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
                                 grid=3)[0]
         assert torch.allclose(gridded(x, 2).c2w, expected, atol=1e-5)
+    judged = make_model(context_baseline=0.5, pose_refine_steps=4, pose_refine_grid=3,
+                        pose_refine_survivors=4, pose_refine_judge=True).eval()
+    with torch.no_grad():
+        expected = refine_poses(normed, head.K, head.c2w, 2, 1.0, 100.0, 4, baseline=0.5,
+                                grid=3, survivors=4, judge=True)[0]
+        assert torch.allclose(judged(x, 2).c2w, expected, atol=1e-5)
     assert (expected - out.c2w).abs().max() > 1e-4  # the restarts moved the cameras again
 
 
@@ -890,6 +922,7 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
      "pose_refine_survivors"),
     (dict(pose_refine_steps=4, pose_refine_grid=-1), "pose_refine_grid"),
     (dict(pose_refine_steps=4, pose_refine_grid=409), "pose_refine_grid"),
+    (dict(pose_refine_steps=4, pose_refine_judge=1), "pose_refine_judge"),
     (dict(depth_sweep=1), "depth_sweep"),
     (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])
