@@ -536,7 +536,8 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     its grid starts and --pose-refine-judge with its final judge (which move them again); a
     procedural split other than test / val is refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
-            "--prior-scenes", "6", "--n-figures", "0"]
+            "--prior-scenes", "6", "--n-figures", "0",
+            "--pose-refine-judge", "false"]  # the preset's judge off, but where said (last wins)
     ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
     ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
                     "--pose-refine-grid", "0", "--out", str(tmp_path / "ba")])
