@@ -1070,13 +1070,15 @@ def match_cost(cost, temperature=SWEEP_TEMPERATURE):
     return 1 - (temperature * torch.logsumexp(cost / temperature, dim=2)).mean((-2, -1))
 
 
-def judge_terms(images, K, c2w, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW, near=0.5, far=10.0):
+def judge_terms(images, K, c2w, near, far, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW):
     """refine_poses' final judge (pose_refine_judge): match_cost of plane sweeps at full
     resolution, one per colour channel (each locally normalised on its own, so a red edge on a
     green wall counts though its grey level is flat), averaged over the channels, with a
-    window x window box and n_planes planes in [near, far]. Finer, wider and in colour: it tells
-    apart poses that the descent's 1/2-resolution grey score ranks wrongly (README). images
-    (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
+    window x window box and n_planes planes in [near, far]: the normalised cross-correlation of
+    colour patches by which multi-view stereo scores a depth hypothesis (PMVS, Furukawa and
+    Ponce 2010), each pixel at its best plane. Finer, wider and in colour: it tells apart poses
+    that the descent's 1/2-resolution grey score ranks wrongly (README). images (B, V, 3, H, W)
+    normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
     planes = sweep_planes(near, far, n_planes, images)
     terms = [match_cost(plane_sweep_cost(images[:, :, i : i + 1], K, c2w, planes, window))
              for i in range(images.shape[2])]  # per channel: local_normalise of one channel
@@ -1146,10 +1148,10 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     and the head's translation direction is often in the wrong one. So the 1/4-resolution half
     also runs from `starts` more starts, each the head's cameras with every view's translation
     turned to one direction d of the cube grid (length kept: t_v <- |t_v| d), all in one batch
-    (B S scenes, S = 1 + starts + grid, each start a candidate too); at the switch to 1/2 resolution each
-    group goes on from the `survivors` starts whose iterates match best there, and keeps the
-    best candidate of all. With survivors = 1 + starts this is exactly the best of separate
-    runs from each start.
+    (B S scenes, S = 1 + starts + grid, each start a candidate too); at the switch to 1/2
+    resolution each group goes on from the `survivors` starts whose iterates match best there,
+    and keeps the best candidate of all. With survivors = 1 + starts this is exactly the best of
+    separate runs from each start.
 
     Grid (grid = k > 0): the descents still begin near where they start, and the head's rotation
     is about the identity whatever the turn. So before the descent every view scores each of the
@@ -1241,8 +1243,8 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
         for part in motions.split(chunk, dim=1):  # (B, n, V - 1, 4, 4)
             n = part.shape[1]
             c = torch.cat([view0.expand(-1, n, -1, -1, -1), part], 2).flatten(0, 1)  # (B n, V, ..)
-            zero = torch.zeros(B * n, V - 1, 3, dtype=c.dtype, device=c.device)  # no increment:
-            terms = sweep(4, apply(c, zero, zero), n).unflatten(0, (B, n))  # renormalised; (B, n, V)
+            zero = torch.zeros(B * n, V - 1, 3, dtype=c.dtype, device=c.device)  # no increment
+            terms = sweep(4, apply(c, zero, zero), n).unflatten(0, (B, n))  # (B, n, V)
             view_terms = terms[..., 1:].clone()  # (B, n, V - 1)
             if n_context >= 2:  # view 0's term (against view 1) is the context group's too
                 view_terms[..., 0] += terms[..., 0]
@@ -1279,7 +1281,7 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     keep_better(c, sweep(2, c, k))
     if judge:  # candidates (B, k + 2, V, 4, 4): the head's, the best so far, each survivor's last
         cands = torch.cat([head[:, None], best[:, None], c.unflatten(0, (B, k))], 1)
-        terms = torch.stack([judge_terms(images, K, cands[:, j], near=near, far=far)
+        terms = torch.stack([judge_terms(images, K, cands[:, j], near, far)
                              for j in range(k + 2)], 1)  # (B, k + 2, V), one candidate at a time
         j = scores(terms.flatten(0, 1)).unflatten(0, (B, k + 2)).argmin(1, keepdim=True)
         best, best_terms = pick(cands, j)[:, 0], pick(terms, j)[:, 0]  # (B, V, 4, 4), (B, V)

@@ -397,8 +397,7 @@ def refined_cameras(model, images, out, n_context, steps):
     here in training (no gradient) and without its restarts, grid starts or judge
     (pose_refine_starts, pose_refine_grid, pose_refine_judge: the distillation screens were
     measured before they existed, and they make the eval-mode forward several times slower,
-    README): images (B, V, 3, H, W) in [0, 1] -> c2w
-    (B, V, 4, 4)."""
+    README): images (B, V, 3, H, W) in [0, 1] -> c2w (B, V, 4, 4)."""
     net = unwrap(model)
     c = net.config
     return nas3r.refine_poses(net.normalise(images), out.K, out.c2w, n_context, c.near, c.far,

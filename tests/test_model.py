@@ -477,7 +477,7 @@ def test_pose_refinement_grid_starts_are_the_best_planar_motions(judge):
             for v in (1, 2):
                 candidates = [c2w[one]] + [with_views(motions[one, g], one) for g in
                                            order[b, :, v - 1].tolist()]
-                judged = (lambda c: judge_terms(x[one], K[one], c)) if judge else (
+                judged = (lambda c: judge_terms(x[one], K[one], c, 0.5, 10.0)) if judge else (
                     lambda c: terms(c, 2, one))
                 cost = torch.stack([judged(c)[0] for c in candidates])  # (1 + k, V)
                 group = cost[:, :2].sum(1) if v == 1 else cost[:, v]
@@ -501,13 +501,14 @@ def test_judge_terms_is_the_mean_of_one_sweep_per_colour_channel():
     planes = sweep_planes(0.5, 10.0, JUDGE_PLANES, x)
     sweep = lambda im: match_cost(plane_sweep_cost(im, K, c2w, planes, JUDGE_WINDOW))
     grey = x[:, :, :1].expand(-1, -1, 3, -1, -1)
-    assert torch.allclose(judge_terms(grey, K, c2w), sweep(grey), atol=1e-6)
+    assert torch.allclose(judge_terms(grey, K, c2w, 0.5, 10.0), sweep(grey), atol=1e-6)
     per_channel = [sweep(x[:, :, i : i + 1].expand(-1, -1, 3, -1, -1)) for i in range(3)]
-    assert torch.allclose(judge_terms(x, K, c2w), sum(per_channel) / 3, atol=1e-6)
-    assert not torch.allclose(judge_terms(x, K, c2w), sweep(x), atol=1e-3)  # not the grey one
+    assert torch.allclose(judge_terms(x, K, c2w, 0.5, 10.0), sum(per_channel) / 3, atol=1e-6)
+    colour = judge_terms(x, K, c2w, 0.5, 10.0)
+    assert not torch.allclose(colour, sweep(x), atol=1e-3)  # not the grey sweep
     normed, K, truth = room_pair(0)
-    wrong = judge_terms(normed, K, turned(truth, 0.0, 60.0))
-    assert judge_terms(normed, K, truth).sum() < wrong.sum()
+    wrong = judge_terms(normed, K, turned(truth, 0.0, 60.0), 0.5, 10.0)
+    assert judge_terms(normed, K, truth, 0.5, 10.0).sum() < wrong.sum()
 
 
 def test_pose_refinement_grid_finds_a_pose_the_descent_misses():
