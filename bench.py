@@ -13,9 +13,9 @@ Sections
                    CPU peer benchmark, so the numbers compare).
   model            the tiny preset's forward + backward at B = 4, V = 3, 64^2 (and the plain
                    model's), its evaluation-mode forward with the preset's pose refinement (grid
-                   search, every start surviving, final judge), with the grid's first preset (2
-                   survivors, no judge), with the 6 restarts instead, with neither and without
-                   the refinement,
+                   search, every start surviving, final judge) and stereo depth, without the
+                   stereo depth, with the grid's first preset (2 survivors, no judge), with the 6
+                   restarts instead, with neither and without the refinement,
                    and the parameters and 2-view GMac of the full-scale presets beside the
                    paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
@@ -197,10 +197,10 @@ def bench_training_render(args):
 def bench_model(args):
     """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
     its measures (cost volume, context baseline, pose refinement); its evaluation-mode forward
-    with the preset's pose refinement (grid search, every start surviving, final judge), with the
-    grid's first preset (2 survivors, no judge), with the 6 restarts instead, with neither and
-    without the refinement; and the full-scale presets' parameters and 2-view GMac beside the
-    paper's Tab. "Inference efficiency"."""
+    with the preset's pose refinement (grid search, every start surviving, final judge) and stereo
+    depth, without the stereo depth, with the grid's first preset (2 survivors, no judge), with
+    the 6 restarts instead, with neither and without the refinement; and the full-scale presets'
+    parameters and 2-view GMac beside the paper's Tab. "Inference efficiency"."""
     import nas3r
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -231,7 +231,8 @@ def bench_model(args):
         print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
               f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
     # evaluation mode: the pose refinement (pose_refine_steps) runs there only
-    variants = (("preset", {}),  # the grid, every start surviving, the final judge
+    variants = (("preset", {}),  # the grid, every start surviving, the final judge, stereo depth
+                ("no stereo depth", dict(depth_stereo=False)),
                 ("grid, 2 survivors", dict(pose_refine_survivors=2, pose_refine_judge=False)),
                 ("6 restarts", dict(pose_refine_starts=6, pose_refine_grid=0,
                                     pose_refine_survivors=2, pose_refine_judge=False)),
@@ -251,7 +252,8 @@ def bench_model(args):
         c = model.config
         print(f"{'tiny, eval mode':28s} {label:18s} (steps {c.pose_refine_steps}, starts "
               f"{c.pose_refine_starts}, grid {c.pose_refine_grid}, survivors "
-              f"{c.pose_refine_survivors}, judge {c.pose_refine_judge}): forward "
+              f"{c.pose_refine_survivors}, judge {c.pose_refine_judge}, stereo "
+              f"{c.depth_stereo}): forward "
               f"{statistics.median(times[1:]) * 1e3:.1f} ms")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}

@@ -942,11 +942,15 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
         froms = ([f"{starts} directions"] if starts else []) + (
             [f"the {grid} best planar motions of {nas3r.GRID_SIZE}"] if grid else [])
         restarts = f", restarted from {' and '.join(froms)}" if froms else ""
-        judged = (", the result judged at full resolution in colour"
+        judged = (", the result judged at full resolution in colour, semi-globally aggregated"
                   if getattr(config, "pose_refine_judge", False) else "")
         metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
                                 f"adjustment in the model{restarts}{judged} (pose_refine_steps; "
                                 f"no ground truth)")
+    if getattr(config, "depth_stereo", False):
+        metrics["notes"].append("depth: two-view stereo of the context views with the predicted "
+                                "cameras where the views agree, the network's depth elsewhere "
+                                "(depth_stereo; no ground truth)")
     metrics["scenes"] = records
     return metrics
 
@@ -1099,8 +1103,12 @@ def parse_args(argv=None):
                    help="starts each camera group takes through the refinement's fine half "
                    "(1 + starts + grid: every start); default: the checkpoint's")
     p.add_argument("--pose-refine-judge", choices=("true", "false"),
-                   help="judge the refinement's candidates at full resolution in colour "
-                   "(nas3r.judge_terms) instead of by the descent's own score; default: the "
+                   help="judge the refinement's candidates at full resolution in colour, "
+                   "semi-globally aggregated (nas3r.judge_terms) instead of by the descent's "
+                   "own score; default: the checkpoint's")
+    p.add_argument("--depth-stereo", choices=("true", "false"),
+                   help="replace the network's context depth by two-view stereo with the "
+                   "predicted cameras where the views agree (nas3r.stereo_depth); default: the "
                    "checkpoint's")
     g = p.add_argument_group("data")
     g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
@@ -1139,6 +1147,8 @@ def main(argv=None):
     changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     if args.pose_refine_judge is not None:
         changes["pose_refine_judge"] = args.pose_refine_judge == "true"
+    if args.depth_stereo is not None:
+        changes["depth_stereo"] = args.depth_stereo == "true"
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)

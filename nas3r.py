@@ -59,9 +59,13 @@ plane sweep's matching score (match_cost); the tiny preset takes 40 steps, since
 alone did not beat the pose prior on new rooms (README), and, since a descent stays in the basin
 it starts in, starts them also from the 16 best of 408 planar motions of each view (yaw x
 heading, pose_refine_grid, planar_grid), scored before the descent, and judges the candidates at
-the end at full resolution in colour (pose_refine_judge, judge_terms); pose_refine_starts
+the end at full resolution in colour, its matching cost aggregated semi-globally
+(pose_refine_judge, judge_terms, sgm_aggregate); pose_refine_starts
 restarts them from the axis directions of the translation instead (start_directions).
-translation_scale multiplies the translations.
+depth_stereo replaces the context depth in eval mode by two-view semi-global stereo with those
+cameras, left-right checked, where the views agree, and the head's depth rescaled elsewhere
+(stereo_depth): the tiny head's depth is one average room for every scene. translation_scale
+multiplies the translations.
 
 Size, from count_params / count_gmacs (2 views, meta device): "vggt" 1221.9 M parameters and
 613.4 GMac (paper: 1223.2 M, 607.65 GMac); "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -99,10 +103,20 @@ START_COUNTS = tuple(START_NONZERO)
 GRID_YAW_DEG, GRID_YAWS, GRID_HEADINGS = 24.0, 17, 24
 GRID_SIZE = GRID_YAWS * GRID_HEADINGS
 # pose_refine_judge -> how refine_poses re-judges its candidates at the end (judge_terms): full
-# resolution, each colour channel locally normalised and swept on its own, a 9 x 9 window, 32
-# planes (chosen on 100 validation pairs among about 30 settings of resolution, window, planes,
-# colour and score: README)
-JUDGE_WINDOW, JUDGE_PLANES = 9, 32
+# resolution, each colour channel locally normalised on its own and their products averaged, a
+# 5 x 5 window, 32 planes, and the matching cost aggregated along 4 scanlines with penalties P1
+# for a step of one plane and P2 for a larger jump (sgm_aggregate; chosen on 100 validation pairs
+# and two models among windows 3-9, 16-64 planes, penalties, colour and scores, then checked on two
+# more: README)
+JUDGE_WINDOW, JUDGE_PLANES = 5, 32
+JUDGE_P1, JUDGE_P2 = 0.03, 0.3
+# depth_stereo -> stereo_depth: the context pair's plane sweep with the (refined) cameras at full
+# resolution in colour, 48 planes, 5 x 5 window, aggregated semi-globally with heavier penalties
+# than the judge's (a depth map, not a score); a pixel keeps its stereo depth where its partner
+# view agrees within one plane step of inverse depth, and a scene keeps any only where more than
+# half of its pixels agree (chosen on 30 validation rooms and two models: README)
+STEREO_PLANES, STEREO_WINDOW, STEREO_P1, STEREO_P2 = 48, 5, 0.4, 2.0
+STEREO_TOLERANCE, STEREO_MIN_AGREEMENT = 1.0, 0.5
 IDENTITY_FOV = 2 * math.atan(0.5)  # about 53.13 deg: focal = image size (NAS3R's camera init)
 
 
@@ -187,7 +201,8 @@ class NAS3RConfig:
     pose_refine_judge: bool = False  # with pose_refine_steps > 0: choose each group's result
     #                                  among its candidates (the head's cameras, the best iterate,
     #                                  every survivor's last) by judge_terms (full resolution,
-    #                                  colour) instead of the descent's own 1/2-resolution score
+    #                                  colour, semi-global aggregation) instead of the descent's
+    #                                  own 1/2-resolution score
     pose_refine_grid: int = 0        # with pose_refine_steps > 0: also start from this many of
     #                                  the best planar motions of each view (yaw x heading,
     #                                  planar_grid), scored at 1/4 resolution before the descent;
@@ -197,6 +212,10 @@ class NAS3RConfig:
     #                                  with the predicted cameras (plane_sweep_cost): depth =
     #                                  sum_k softmax_k(cost_k / T + x_k) d_k, x the depth head's
     #                                  D logits; replaces the sigmoid; 0: off (the paper)
+    depth_stereo: bool = False       # in eval mode, with >= 2 context views: replace the head's
+    #                                  depth by two-view stereo with the (refined) cameras where
+    #                                  the views agree, the head's depth rescaled elsewhere
+    #                                  (stereo_depth); the Gaussians are lifted from it
     # compute
     grad_checkpoint: bool = False    # recompute transformer blocks in backward (saves memory)
     bf16: bool = False               # bf16 autocast in encoder and decoder; heads stay fp32
@@ -248,6 +267,11 @@ class NAS3RConfig:
         if not isinstance(self.pose_refine_judge, bool):
             raise ValueError(f"pose_refine_judge: expected true or false, "
                              f"got {self.pose_refine_judge!r}")
+        if not isinstance(self.depth_stereo, bool):
+            raise ValueError(f"depth_stereo: expected true or false, got {self.depth_stereo!r}")
+        if self.depth_stereo and self.centres != "depth":
+            raise ValueError(f"depth_stereo: needs centres='depth' (a depth map to replace), "
+                             f"got centres={self.centres!r}")
         if self.depth_sweep < 0 or self.depth_sweep == 1:
             raise ValueError(f"depth_sweep: expected 0 (off) or >= 2 planes, "
                              f"got {self.depth_sweep}")
@@ -274,15 +298,17 @@ PRESETS = {
     # 40 steps of photometric bundle adjustment of the predicted cameras (refine_poses), which the
     # camera head alone did not learn to replace, started also from the 16 best planar motions
     # of each view, every start surviving, the result judged at the end at full resolution in
-    # colour (the head predicts about the identity rotation whatever the turn, a descent stays
-    # in the basin it starts in, and the descent's own score often prefers a wrong candidate:
-    # README; the 6 axis restarts, pose_refine_starts=6, were the preset before and did worse
-    # beside the grid; 2 survivors without the judge were the grid's first preset and did worse
-    # on each of four trained models).
+    # colour with a semi-global aggregation (the head predicts about the identity rotation
+    # whatever the turn, a descent stays in the basin it starts in, and the descent's own score
+    # often prefers a wrong candidate: README; the 6 axis restarts, pose_refine_starts=6, were
+    # the preset before and did worse beside the grid; 2 survivors without the judge were the
+    # grid's first preset and did worse on each of four trained models); and, also at
+    # evaluation, the context depth from two-view stereo with those cameras where the views agree
+    # (depth_stereo: the head's depth is one average room for every scene).
     # --correlation_radius 0 --context_baseline 0 --pose_refine_steps 0 is the plain model.
     "tiny": NAS3RConfig(near=0.5, far=10.0, correlation_radius=8, correlation_symmetric=True,
                         context_baseline=0.5, pose_refine_steps=40, pose_refine_grid=16,
-                        pose_refine_survivors=1 + 16, pose_refine_judge=True),
+                        pose_refine_survivors=1 + 16, pose_refine_judge=True, depth_stereo=True),
     # a GPU in hours, or a patient CPU, at 128 x 128
     "small": NAS3RConfig(
         image_size=(128, 128), enc_dim=256, enc_depth=4, enc_heads=8, enc_registers=4,
@@ -1030,13 +1056,16 @@ def plane_sweep_cost(images, K, c2w, planes, window=5):
 
 def sweep_normalised(g, K, c2w, planes, window=5):
     """plane_sweep_cost on images already normalised by local_normalise: g (B, Vc, H, W), Vc >= 2
-    -> (B, Vc, D, H, W). Split out so that refine_poses normalises each image once."""
-    B, Vc, H, W = g.shape
+    -> (B, Vc, D, H, W). Split out so that refine_poses normalises each image once. g may also
+    be (B, Vc, C, H, W), C normalised channels sampled at the same positions: the cost is then
+    the mean over channels of their products (judge_terms' colour)."""
+    channels = g if g.dim() == 5 else g[:, :, None]  # (B, Vc, C, H, W)
+    B, Vc, C, H, W = channels.shape
     D = len(planes)
     partners = [1] + [0] * (Vc - 1)
     to_partner = invert_rigid(c2w[:, partners]) @ c2w  # (B, Vc, 4, 4): camera v -> camera u
-    rays = lift_depth(torch.ones_like(g), K, torch.eye(4, dtype=g.dtype, device=g.device)
-                      .expand(B, Vc, 4, 4))  # (B, Vc, H, W, 3): K^-1 [p + 0.5, 1]
+    eye = torch.eye(4, dtype=g.dtype, device=g.device).expand(B, Vc, 4, 4)
+    rays = lift_depth(channels.new_ones(B, Vc, H, W), K, eye)  # (B, Vc, H, W, 3): K^-1 [p + 0.5, 1]
     R, t = to_partner[..., :3, :3], to_partner[..., :3, 3]
     turned = torch.einsum("bvij,bvhwj->bvhwi", R, rays)  # (B, Vc, H, W, 3): R K^-1 [p + 0.5, 1]
     # X_u = d_k R K^-1 [p + 0.5, 1] + t: each pixel at each depth, in camera u (B, Vc, D, H, W, 3)
@@ -1048,11 +1077,12 @@ def sweep_normalised(g, K, c2w, planes, window=5):
     u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
     v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
     grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # grid_sample's [-1, 1], corners
-    warped = F.grid_sample(g[:, partners].flatten(0, 1)[:, None],  # (B Vc, 1, H, W)
+    warped = F.grid_sample(channels[:, partners].flatten(0, 1),  # (B Vc, C, H, W)
                            grid.flatten(0, 1).flatten(1, 2),  # (B Vc, D H, W, 2)
                            mode="bilinear", padding_mode="zeros", align_corners=False)
-    warped = warped.view(B, Vc, D, H, W) * in_front
-    return box_filter(g[:, :, None] * warped, window)  # (B, Vc, D, H, W)
+    warped = warped.view(B, Vc, C, D, H, W) * in_front[:, :, None]
+    product = (channels[:, :, :, None] * warped).mean(2)  # (B, Vc, D, H, W)
+    return box_filter(product, window)  # (B, Vc, D, H, W)
 
 
 def sweep_depth(cost, logits, planes, temperature=SWEEP_TEMPERATURE):
@@ -1070,19 +1100,120 @@ def match_cost(cost, temperature=SWEEP_TEMPERATURE):
     return 1 - (temperature * torch.logsumexp(cost / temperature, dim=2)).mean((-2, -1))
 
 
-def judge_terms(images, K, c2w, near, far, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW):
-    """refine_poses' final judge (pose_refine_judge): match_cost of plane sweeps at full
-    resolution, one per colour channel (each locally normalised on its own, so a red edge on a
-    green wall counts though its grey level is flat), averaged over the channels, with a
-    window x window box and n_planes planes in [near, far]: the normalised cross-correlation of
-    colour patches by which multi-view stereo scores a depth hypothesis (PMVS, Furukawa and
-    Ponce 2010), each pixel at its best plane. Finer, wider and in colour: it tells apart poses
-    that the descent's 1/2-resolution grey score ranks wrongly (README). images (B, V, 3, H, W)
-    normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
+def sgm_scanline(cost, p1, p2):
+    """One scanline of semi-global matching (Hirschmuller 2008), left to right along the last
+    axis: L(x, d) = C(x, d) + min(L(x - 1, d), L(x - 1, d +- 1) + p1, min_k L(x - 1, k) + p2)
+    - min_k L(x - 1, k). Up to a constant per pixel, L(x, d) is the least energy of any plane
+    labelling of the scanline up to x that ends at plane d: the sum of the costs plus p1 for each
+    step of one plane and p2 for each larger jump (0 <= p1 <= p2). cost (N, D, H, W), planes
+    along dim 1 -> L (N, D, H, W)."""
+    far = torch.full_like(cost[:, :1, :, 0], float("inf"))  # (N, 1, H): no plane beyond the ends
+    out = torch.empty_like(cost)
+    out[..., 0] = previous = cost[..., 0]
+    for x in range(1, cost.shape[-1]):
+        least = previous.min(1, keepdim=True).values  # (N, 1, H)
+        neighbour = torch.minimum(torch.cat([previous[:, 1:], far], 1),
+                                  torch.cat([far, previous[:, :-1]], 1))  # (N, D, H): d +- 1
+        step = torch.minimum(torch.minimum(previous, least + p2), neighbour + p1)
+        out[..., x] = previous = cost[..., x] + step - least
+    return out
+
+
+def sgm_aggregate(cost, p1, p2):
+    """Semi-global aggregation of a matching cost (N, D, H, W), lower is better: the mean of
+    sgm_scanline along the 4 image axes (left/right, right/left, down, up). A pixel's aggregated
+    cost is then low at a plane only where its scanlines reach that plane cheaply, so scattered
+    per-pixel matches, as a wrong pose gives, cost more than a piecewise smooth depth."""
+    rows = lambda c: sgm_scanline(c, p1, p2)
+    columns = lambda c: rows(c.transpose(-1, -2)).transpose(-1, -2)
+    return (rows(cost) + rows(cost.flip(-1)).flip(-1)
+            + columns(cost) + columns(cost.flip(-2)).flip(-2)) / 4
+
+
+def judge_terms(images, K, c2w, near, far, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW,
+                p1=JUDGE_P1, p2=JUDGE_P2):
+    """refine_poses' final judge (pose_refine_judge): a plane sweep at full resolution in colour
+    (each channel locally normalised on its own, so a red edge on a green wall counts though its
+    grey level is flat, and the products averaged over the channels: the normalised
+    cross-correlation of colour patches by which multi-view stereo scores a depth, PMVS, Furukawa
+    and Ponce 2010), window x window box, n_planes planes in [near, far]; its matching cost 1 -
+    cost aggregated semi-globally (sgm_aggregate with penalties p1, p2), and each pixel's least
+    aggregated cost averaged over the image. Unlike match_cost, where each pixel takes its best
+    plane alone, a wrong pose now pays for the ragged depth it needs to match. images (B, V, 3,
+    H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
     planes = sweep_planes(near, far, n_planes, images)
-    terms = [match_cost(plane_sweep_cost(images[:, :, i : i + 1], K, c2w, planes, window))
-             for i in range(images.shape[2])]  # per channel: local_normalise of one channel
-    return torch.stack(terms).mean(0)
+    g = torch.stack([local_normalise(images[:, :, i : i + 1], window)
+                     for i in range(images.shape[2])], 2)  # (B, V, 3, H, W), one per channel
+    cost = sweep_normalised(g, K, c2w, planes, window)  # (B, V, D, H, W)
+    aggregated = sgm_aggregate(1 - cost.flatten(0, 1), p1, p2)  # (B V, D, H, W)
+    return aggregated.min(1).values.mean((-2, -1)).unflatten(0, cost.shape[:2])  # (B, V)
+
+
+def sweep_partner_depth(depth, K, c2w):
+    """Each context view's depth seen from its partner (view 1 for view 0, view 0 for the others,
+    as plane_sweep_cost): every pixel of v lifted at its depth, moved into u's camera; returns
+    its inverse depth there 1 / z_u (B, Vc, H, W), u's own depth at the nearest pixel it lands on
+    (B, Vc, H, W), and whether it lands inside u's image in front of u (B, Vc, H, W) bool."""
+    B, Vc, H, W = depth.shape
+    partners = [1] + [0] * (Vc - 1)
+    to_partner = invert_rigid(c2w[:, partners]) @ c2w  # (B, Vc, 4, 4): camera v -> camera u
+    eye = torch.eye(4, dtype=depth.dtype, device=depth.device).expand(B, Vc, 4, 4)
+    X = lift_depth(depth, K, eye)  # (B, Vc, H, W, 3) in camera v
+    Xu = torch.einsum("bvij,bvhwj->bvhwi", to_partner[..., :3, :3], X) + to_partner[
+        :, :, None, None, :3, 3]  # (B, Vc, H, W, 3) in camera u
+    in_front = Xu[..., 2] > 1e-3
+    z = torch.where(in_front, Xu[..., 2], torch.ones_like(Xu[..., 2]))
+    Ku = K[:, partners][:, :, None, None]  # (B, Vc, 1, 1, 3, 3)
+    u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
+    v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
+    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # (B, Vc, H, W, 2)
+    seen = F.grid_sample(depth[:, partners].flatten(0, 1)[:, None], grid.flatten(0, 1),
+                         mode="nearest", padding_mode="border", align_corners=False)
+    inside = in_front & (grid.abs() < 1).all(-1)
+    return 1 / z, seen.view(B, Vc, H, W), inside
+
+
+def stereo_depth(images, K, c2w, depth, near, far, n_planes=STEREO_PLANES, window=STEREO_WINDOW,
+                 p1=STEREO_P1, p2=STEREO_P2, tolerance=STEREO_TOLERANCE,
+                 min_agreement=STEREO_MIN_AGREEMENT):
+    """Two-view stereo depth for the context views (depth_stereo), fused into the head's depth.
+
+    1. Stereo: the plane sweep of judge_terms (full resolution, each colour channel normalised
+       on its own, window x window, n_planes inverse-depth planes in [near, far]) with the given
+       cameras, its matching cost 1 - cost aggregated semi-globally (sgm_aggregate, p1, p2), and
+       each pixel's depth the plane of least aggregated cost (semi-global matching, Hirschmuller
+       2008).
+    2. Left-right check (as SGM's): a pixel keeps its stereo depth where, moved into its
+       partner view at that depth, it lands inside the partner image and its inverse depth there
+       is within `tolerance` plane steps of the partner's own stereo depth at that pixel
+       (sweep_partner_depth). With wrong cameras the two views' depths disagree.
+    3. Fusion, scene by scene: where more than `min_agreement` of a scene's context pixels pass,
+       those take their stereo depth and the rest the head's depth times the ratio of the
+       medians over the passing pixels (so the two agree in scale); elsewhere the head's depth
+       is kept whole. No target reaches it: context images and cameras only.
+
+    The head's depth is one average room for every scene at this scale (README); stereo with
+    right cameras has the scene's own geometry, and the check and the gate keep it only where
+    the cameras are probably right. images (B, Vc, 3, H, W) normalised, Vc >= 2; K (B, Vc, 3, 3)
+    pixels; c2w (B, Vc, 4, 4); depth (B, Vc, H, W) the head's -> fused depth (B, Vc, H, W).
+    """
+    planes = sweep_planes(near, far, n_planes, images)  # (D,)
+    g = torch.stack([local_normalise(images[:, :, i : i + 1], window)
+                     for i in range(images.shape[2])], 2)  # (B, Vc, 3, H, W), one per channel
+    cost = sweep_normalised(g, K, c2w, planes, window)  # (B, Vc, D, H, W)
+    aggregated = sgm_aggregate(1 - cost.flatten(0, 1), p1, p2).unflatten(0, cost.shape[:2])
+    stereo = planes[aggregated.argmin(2)]  # (B, Vc, H, W)
+    inverse, partner, inside = sweep_partner_depth(stereo, K, c2w)
+    step = (1 / near - 1 / far) / (n_planes - 1)  # one plane step of inverse depth
+    agree = inside & ((inverse - 1 / partner).abs() <= tolerance * step)  # (B, Vc, H, W)
+    fused = []
+    for b in range(len(depth)):  # scene by scene: the gate and the scale are per scene
+        if agree[b].float().mean() <= min_agreement:
+            fused.append(depth[b])
+            continue
+        ratio = stereo[b][agree[b]].median() / depth[b][agree[b]].median()
+        fused.append(torch.where(agree[b], stereo[b], depth[b] * ratio))
+    return torch.stack(fused)
 
 
 def downsample_view(images, K, factor):
@@ -1165,8 +1296,9 @@ def refine_poses(images, K, c2w, n_context, near, far, steps, baseline=0.0, n_pl
     Judge (judge = True): the descent's score at 1/2 resolution ranks wrong poses first on many
     pairs, though a better one is among the candidates (README). So at the end each group's
     candidates, the head's cameras, its best iterate so far and every survivor's last iterate,
-    are judged again by judge_terms (full resolution, colour, wider window, more planes) and the
-    best by that judge is the result; the terms returned are then judge_terms' too.
+    are judged again by judge_terms (full resolution, colour, more planes, the matching cost
+    aggregated semi-globally so that a ragged depth costs) and the best by that judge is the
+    result; the terms returned are then judge_terms' too.
 
     images (B, V, 3, H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) relative to view 0.
     """
@@ -1468,6 +1600,10 @@ class NAS3R(nn.Module):
         ctx = slice(0, n_context)  # only context views get depth and Gaussians
         hooks = [hooks[i][:, ctx] for i in self.config.dpt_hooks]
         depth, means, cost = self.centres(hooks, grid, normed[:, ctx], K[:, ctx], c2w[:, ctx])
+        if self.config.depth_stereo and not self.training and n_context >= 2:
+            c = self.config  # two-view stereo with the (refined) cameras where the views agree
+            depth = stereo_depth(normed[:, ctx], K[:, ctx], c2w[:, ctx], depth, c.near, c.far)
+            means = lift_depth(depth, K[:, ctx], c2w[:, ctx])  # (B, Vc, H, W, 3)
         raw = self.gaussian_head(hooks, grid, normed[:, ctx])  # (B, Vc, C, H, W)
         opacities, scales, quats, sh = gaussian_parameters(raw, depth, K[:, ctx], images[:, ctx],
                                                            self.config)

@@ -533,11 +533,13 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
     that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras, and
     --pose-refine-starts / --pose-refine-survivors with its restarts, --pose-refine-grid with
-    its grid starts and --pose-refine-judge with its final judge (which move them again); a
-    procedural split other than test / val is refused."""
+    its grid starts and --pose-refine-judge with its final judge (which move them again);
+    --depth-stereo switches the stereo depth (the notes say so); a procedural split other than
+    test / val is refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
             "--prior-scenes", "6", "--n-figures", "0",
-            "--pose-refine-judge", "false"]  # the preset's judge off, but where said (last wins)
+            "--pose-refine-judge", "false",  # the preset's judge off, but where said (last wins)
+            "--depth-stereo", "false"]  # and its stereo depth
     ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
     ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
                     "--pose-refine-grid", "0", "--out", str(tmp_path / "ba")])
@@ -574,6 +576,13 @@ def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
     assert any("judged at full resolution in colour" in n for n in judged["notes"])
     assert not any("judged" in n for n in unjudged["notes"])
     assert cams(judged) != cams(unjudged)
+    ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--depth-stereo", "true",
+                    "--out", str(tmp_path / "stereo")])
+    stereo = json.loads((tmp_path / "stereo" / "metrics.json").read_text())
+    assert any("two-view stereo" in n for n in stereo["notes"])
+    assert not any("stereo" in n for n in plain["notes"] + judged["notes"])
+    model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), depth_stereo=True)
+    assert model.config.depth_stereo
     with pytest.raises(ValueError, match="pose_refine_survivors"):
         ev.main(args + ["--pose-refine-survivors", "0", "--out", str(tmp_path / "x")])
     with pytest.raises(ValueError, match="pose_refine_grid"):

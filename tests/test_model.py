@@ -9,6 +9,8 @@ under shared weights, and the full-scale presets match the paper's parameter and
 (counted on the meta device).
 """
 import dataclasses
+import functools
+import itertools
 import math
 
 import pytest
@@ -23,6 +25,8 @@ from nas3r import (IDENTITY_FOV, IMAGENET_MEAN, IMAGENET_STD, PRESETS, SH_C0, NA
                    correlation_summary, normalise_baseline, box_filter, plane_sweep_cost,
                    sweep_depth, sweep_planes, refine_poses, match_cost, start_directions,
                    planar_grid, GRID_SIZE, downsample_view, judge_terms, JUDGE_PLANES,
+                   sgm_scanline, sgm_aggregate, JUDGE_P1, JUDGE_P2, stereo_depth,
+                   sweep_partner_depth, STEREO_PLANES, STEREO_MIN_AGREEMENT,
                    JUDGE_WINDOW)
 
 H, W = 32, 48  # H != W on purpose
@@ -492,23 +496,139 @@ def test_pose_refinement_grid_starts_are_the_best_planar_motions(judge):
         refine_poses(x, K, c2w, 2, 0.5, 10.0, 0, grid=GRID_SIZE + 1)
 
 
-def test_judge_terms_is_the_mean_of_one_sweep_per_colour_channel():
+def test_sgm_scanline_is_the_least_energy_labelling_of_the_scanline():
+    """sgm_scanline against brute force: at every pixel x and plane d, L(x, d) is, up to a
+    constant per pixel, the least energy of all plane labellings of pixels 0..x that end at d
+    (the costs plus p1 per step of one plane, p2 per larger jump), enumerated here."""
+    g = torch.Generator().manual_seed(3)
+    cost = torch.rand(2, 4, 3, 5, generator=g, dtype=torch.float64)  # (N, D, H, W)
+    p1, p2 = 0.1, 0.35
+    got = sgm_scanline(cost, p1, p2)
+    penalty = lambda a, b: 0.0 if a == b else (p1 if abs(a - b) == 1 else p2)
+    D, W = cost.shape[1], cost.shape[-1]
+    for n, h in itertools.product(range(2), range(3)):
+        for x in range(W):
+            least = torch.full((D,), float("inf"), dtype=torch.float64)
+            for labels in itertools.product(range(D), repeat=x + 1):
+                energy = sum(cost[n, l, h, i] for i, l in enumerate(labels)) + sum(
+                    penalty(a, b) for a, b in zip(labels, labels[1:]))
+                least[labels[-1]] = min(least[labels[-1]], energy)
+            L = got[n, :, h, x]
+            assert torch.allclose(L - L.min(), least - least.min(), atol=1e-12), (n, h, x)
+    assert not torch.allclose(got, cost)  # the penalties matter here: teeth
+
+
+def test_sgm_aggregate_is_symmetric_and_free_without_penalties():
+    """sgm_aggregate averages the 4 scanline directions, so it commutes with flipping and
+    transposing the image; with p1 = p2 = 0 each scanline adds nothing to the cost."""
+    g = torch.Generator().manual_seed(4)
+    cost = torch.rand(2, 6, 7, 7, generator=g, dtype=torch.float64)  # (N, D, H, W)
+    agg = lambda c: sgm_aggregate(c, 0.05, 0.4)
+    assert torch.allclose(agg(cost.flip(-1)), agg(cost).flip(-1), atol=1e-12)
+    assert torch.allclose(agg(cost.flip(-2)), agg(cost).flip(-2), atol=1e-12)
+    assert torch.allclose(agg(cost.transpose(-1, -2)), agg(cost).transpose(-1, -2), atol=1e-12)
+    assert torch.allclose(sgm_aggregate(cost, 0.0, 0.0), cost, atol=1e-12)
+    assert not torch.allclose(agg(cost), cost, atol=1e-3)  # with penalties it does: teeth
+
+
+def test_judge_terms_is_the_aggregated_colour_sweep():
     """judge_terms: for a grey image (three equal channels) it is the grey plane sweep's
-    match_cost with JUDGE_PLANES planes and a JUDGE_WINDOW box; for a colour image, the mean of
-    the three channels' (each channel a grey image of its own); and it prefers the true cameras
-    of a room pair to the same with the translation turned by 60 deg."""
+    matching cost 1 - cost with JUDGE_PLANES planes and a JUDGE_WINDOW box, aggregated by
+    sgm_aggregate, each pixel at its least plane, averaged; for a colour image the cost is the
+    mean of the three channels' sweeps (each channel a grey image of its own); and it prefers
+    the true cameras of a room pair to the same with the translation turned by 60 deg."""
     x, K, c2w = overlapping_views(V=3)
     planes = sweep_planes(0.5, 10.0, JUDGE_PLANES, x)
-    sweep = lambda im: match_cost(plane_sweep_cost(im, K, c2w, planes, JUDGE_WINDOW))
+    sweep = lambda im: plane_sweep_cost(im, K, c2w, planes, JUDGE_WINDOW)  # (B, V, D, H, W)
+    score = lambda cost: sgm_aggregate(1 - cost.flatten(0, 1), JUDGE_P1, JUDGE_P2).amin(1).mean(
+        (-2, -1)).view(cost.shape[:2])
     grey = x[:, :, :1].expand(-1, -1, 3, -1, -1)
-    assert torch.allclose(judge_terms(grey, K, c2w, 0.5, 10.0), sweep(grey), atol=1e-6)
+    assert torch.allclose(judge_terms(grey, K, c2w, 0.5, 10.0), score(sweep(grey)), atol=1e-5)
     per_channel = [sweep(x[:, :, i : i + 1].expand(-1, -1, 3, -1, -1)) for i in range(3)]
-    assert torch.allclose(judge_terms(x, K, c2w, 0.5, 10.0), sum(per_channel) / 3, atol=1e-6)
     colour = judge_terms(x, K, c2w, 0.5, 10.0)
-    assert not torch.allclose(colour, sweep(x), atol=1e-3)  # not the grey sweep
+    assert torch.allclose(colour, score(sum(per_channel) / 3), atol=1e-5)
+    assert not torch.allclose(colour, score(sweep(x)), atol=1e-3)  # not the grey sweep
+    plain = 1 - (sum(per_channel) / 3).amax(2).mean((-2, -1))  # each pixel at its best plane
+    assert (colour - plain).abs().min() > 1e-3  # the aggregation costs something: teeth
     normed, K, truth = room_pair(0)
     wrong = judge_terms(normed, K, turned(truth, 0.0, 60.0), 0.5, 10.0)
     assert judge_terms(normed, K, truth, 0.5, 10.0).sum() < wrong.sum()
+
+
+def test_sweep_partner_depth_of_a_plane_seen_by_a_sideways_step():
+    """sweep_partner_depth against geometry worked by hand: a fronto-parallel plane at depth 2
+    seen by view 0 and by view 1 moved 0.3 along x (focal 30): each pixel of view 0 lands 30 *
+    0.3 / 2 = 4.5 px to its left in view 1 at the same depth 2, so it is inside there from
+    column 4 on (its centre x + 0.5 - 4.5 >= 0); view 1's pixels land 4.5 px to the right."""
+    K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(1, 2, 3, 3)
+    c2w = torch.eye(4).repeat(1, 2, 1, 1)
+    c2w[0, 1, 0, 3] = 0.3
+    depth = torch.full((1, 2, 32, 32), 2.0)
+    inverse, partner, inside = sweep_partner_depth(depth, K, c2w)
+    assert torch.allclose(inverse, torch.full_like(inverse, 0.5), atol=1e-6)
+    assert torch.equal(partner, depth)
+    columns = torch.arange(32)
+    assert torch.equal(inside[0, 0], (columns >= 4).expand(32, 32))
+    assert torch.equal(inside[0, 1], (columns + 0.5 + 4.5 < 32).expand(32, 32))
+    far = depth.clone()
+    far[:, 1] = 4.0  # view 1 says the plane is twice as far: its partner sees inverse 1 / 4
+    inverse, partner, _ = sweep_partner_depth(far, K, c2w)
+    assert torch.allclose(inverse[:, 1], torch.full_like(inverse[:, 1], 0.25), atol=1e-6)
+    assert torch.equal(partner[:, 0], far[:, 1])
+
+
+def room_depth_pair(seed=0, gap=10):
+    """room_pair's views, K and true c2w (baseline 0.5) with the true depth rescaled alike."""
+    import data
+    scene = data.ProceduralDataset("val", kind="room", image_size=(64, 64)).scene(seed, [0, gap])
+    normed, K, c2w = room_pair(seed, gap)
+    scale = 0.5 / (scene.c2w[1, :3, 3] - scene.c2w[0, :3, 3]).norm()
+    return normed, K, c2w, (scene.depth * scale)[None]  # depth (1, 2, 64, 64)
+
+
+def test_stereo_depth_finds_the_room_with_right_cameras_and_keeps_the_head_with_wrong_ones():
+    """stereo_depth on a procedural room pair: with the true cameras most pixels pass the
+    left-right check and the fused depth is nearer the truth than the constant head depth it
+    starts from (median-scaled abs-rel), the passing pixels at their stereo depth; with view 1
+    turned by 60 deg the views disagree and the head's depth comes back unchanged, as it does
+    whenever the gate asks for more agreement than there is."""
+    import eval as ev
+    normed, K, c2w, truth = room_depth_pair(0)
+    head = torch.full_like(truth, 3.0)
+    fused = stereo_depth(normed, K, c2w, head, 0.5, 10.0)
+    constant_error = ev.depth_metrics(head, truth)[0].mean()
+    assert ev.depth_metrics(fused, truth)[0].mean() < 0.8 * constant_error
+    planes = sweep_planes(0.5, 10.0, STEREO_PLANES, normed)
+    on_plane = (fused[..., None] - planes).abs().amin(-1) < 1e-5  # (1, 2, H, W)
+    assert on_plane.float().mean() > STEREO_MIN_AGREEMENT  # the passing pixels: stereo depths
+    rest = fused[~on_plane] / head[~on_plane]
+    assert torch.allclose(rest, rest[:1].expand_as(rest))  # the others: the head's, rescaled
+    wrong = turned(c2w, 0.0, 60.0)
+    assert torch.equal(stereo_depth(normed, K, wrong, head, 0.5, 10.0), head)
+    assert torch.equal(stereo_depth(normed, K, c2w, head, 0.5, 10.0, min_agreement=1.0), head)
+
+
+def test_depth_stereo_replaces_the_depth_and_lifts_the_gaussians_in_eval_mode_only(monkeypatch):
+    """NAS3R(depth_stereo=True): in eval mode out.depth is stereo_depth of the same model's head
+    depth with its cameras (here with the gate open, min_agreement 0, since a random micro model's
+    views hardly agree) and the Gaussian centres are lifted from it; in training mode the model
+    is the same as without it."""
+    import nas3r
+    monkeypatch.setattr(nas3r, "stereo_depth", functools.partial(stereo_depth, min_agreement=0.0))
+    x = images(V=3)
+    plain, stereo = (make_model(depth_stereo=flag).eval() for flag in (False, True))
+    with torch.no_grad():
+        out, got = plain(x, 2), stereo(x, 2)
+        expected = stereo_depth(plain.normalise(x[:, :2]), out.K[:, :2], out.c2w[:, :2],
+                                out.depth, plain.config.near, plain.config.far,
+                                min_agreement=0.0)
+    assert torch.equal(got.depth, expected)
+    assert (expected - out.depth).abs().max() > 1e-3  # the stereo changed the depth: teeth
+    means = lift_depth(expected, out.K[:, :2], out.c2w[:, :2]).flatten(1, 3)  # (B, N, 3)
+    assert torch.allclose(got.means, means, atol=1e-5)
+    assert torch.equal(got.c2w, out.c2w)
+    plain.train(), stereo.train()
+    assert torch.equal(stereo(x, 2).depth, plain(x, 2).depth)
 
 
 def test_pose_refinement_grid_finds_a_pose_the_descent_misses():
@@ -924,6 +1044,8 @@ def test_bad_intrinsics_and_dtype_raise_value_errors():
     (dict(pose_refine_steps=4, pose_refine_grid=-1), "pose_refine_grid"),
     (dict(pose_refine_steps=4, pose_refine_grid=409), "pose_refine_grid"),
     (dict(pose_refine_steps=4, pose_refine_judge=1), "pose_refine_judge"),
+    (dict(depth_stereo=1), "depth_stereo"),
+    (dict(depth_stereo=True, centres="points"), "depth_stereo"),
     (dict(depth_sweep=1), "depth_sweep"),
     (dict(depth_sweep=8, centres="points"), "depth_sweep"),
 ])
