@@ -1145,10 +1145,9 @@ def main(argv=None):
     names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_grid",
              "pose_refine_survivors")
     changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
-    if args.pose_refine_judge is not None:
-        changes["pose_refine_judge"] = args.pose_refine_judge == "true"
-    if args.depth_stereo is not None:
-        changes["depth_stereo"] = args.depth_stereo == "true"
+    for name in ("pose_refine_judge", "depth_stereo"):  # true / false switches
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name) == "true"
     model, ckpt = load_checkpoint(args.ckpt, device, **changes)
     out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
     image_size = tuple(args.image_size or model.config.image_size)

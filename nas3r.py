@@ -1054,6 +1054,19 @@ def plane_sweep_cost(images, K, c2w, planes, window=5):
     return sweep_normalised(local_normalise(images, window), K, c2w, planes, window)
 
 
+def partner_pixels(Xu, Ku, H, W):
+    """Points Xu (..., 3) in a partner camera with intrinsics Ku (..., 3, 3, broadcastable, pixels)
+    -> their depth z there (..., 1 where behind), grid_sample coordinates (..., 2) in [-1, 1]
+    (pixel centres at + 0.5, corners at +-1) and whether they lie in front of it (..., bool).
+    Shared by the plane sweep (sweep_normalised) and the left-right check (sweep_partner_depth)."""
+    z = Xu[..., 2]
+    in_front = z > 1e-3
+    z = torch.where(in_front, z, torch.ones_like(z))
+    u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
+    v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
+    return z, torch.stack([2 * u / W - 1, 2 * v / H - 1], -1), in_front
+
+
 def sweep_normalised(g, K, c2w, planes, window=5):
     """plane_sweep_cost on images already normalised by local_normalise: g (B, Vc, H, W), Vc >= 2
     -> (B, Vc, D, H, W). Split out so that refine_poses normalises each image once. g may also
@@ -1070,13 +1083,8 @@ def sweep_normalised(g, K, c2w, planes, window=5):
     turned = torch.einsum("bvij,bvhwj->bvhwi", R, rays)  # (B, Vc, H, W, 3): R K^-1 [p + 0.5, 1]
     # X_u = d_k R K^-1 [p + 0.5, 1] + t: each pixel at each depth, in camera u (B, Vc, D, H, W, 3)
     Xu = planes.view(D, 1, 1, 1) * turned[:, :, None] + t[:, :, None, None, None]
-    z = Xu[..., 2]  # (B, Vc, D, H, W)
-    in_front = z > 1e-3
-    z = torch.where(in_front, z, torch.ones_like(z))
     Ku = K[:, partners][:, :, None, None, None]  # (B, Vc, 1, 1, 1, 3, 3)
-    u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
-    v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
-    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # grid_sample's [-1, 1], corners
+    _, grid, in_front = partner_pixels(Xu, Ku, H, W)  # (B, Vc, D, H, W, 2), (B, Vc, D, H, W)
     warped = F.grid_sample(channels[:, partners].flatten(0, 1),  # (B Vc, C, H, W)
                            grid.flatten(0, 1).flatten(1, 2),  # (B Vc, D H, W, 2)
                            mode="bilinear", padding_mode="zeros", align_corners=False)
@@ -1130,6 +1138,18 @@ def sgm_aggregate(cost, p1, p2):
             + columns(cost) + columns(cost.flip(-2)).flip(-2)) / 4
 
 
+def colour_sgm_cost(images, K, c2w, planes, window, p1, p2):
+    """The colour plane sweep of judge_terms and stereo_depth, aggregated: each colour channel
+    locally normalised on its own (local_normalise of one channel) and swept with the others at
+    the same positions (sweep_normalised), the matching cost 1 - cost aggregated by sgm_aggregate.
+    images (B, V, 3, H, W) normalised; K (B, V, 3, 3); c2w (B, V, 4, 4); planes (D,) -> (B, V, D,
+    H, W), lower is better."""
+    g = torch.stack([local_normalise(images[:, :, i : i + 1], window)
+                     for i in range(images.shape[2])], 2)  # (B, V, 3, H, W), one per channel
+    cost = sweep_normalised(g, K, c2w, planes, window)  # (B, V, D, H, W)
+    return sgm_aggregate(1 - cost.flatten(0, 1), p1, p2).unflatten(0, cost.shape[:2])
+
+
 def judge_terms(images, K, c2w, near, far, n_planes=JUDGE_PLANES, window=JUDGE_WINDOW,
                 p1=JUDGE_P1, p2=JUDGE_P2):
     """refine_poses' final judge (pose_refine_judge): a plane sweep at full resolution in colour
@@ -1142,11 +1162,8 @@ def judge_terms(images, K, c2w, near, far, n_planes=JUDGE_PLANES, window=JUDGE_W
     plane alone, a wrong pose now pays for the ragged depth it needs to match. images (B, V, 3,
     H, W) normalised; K (B, V, 3, 3) pixels; c2w (B, V, 4, 4) -> terms (B, V)."""
     planes = sweep_planes(near, far, n_planes, images)
-    g = torch.stack([local_normalise(images[:, :, i : i + 1], window)
-                     for i in range(images.shape[2])], 2)  # (B, V, 3, H, W), one per channel
-    cost = sweep_normalised(g, K, c2w, planes, window)  # (B, V, D, H, W)
-    aggregated = sgm_aggregate(1 - cost.flatten(0, 1), p1, p2)  # (B V, D, H, W)
-    return aggregated.min(1).values.mean((-2, -1)).unflatten(0, cost.shape[:2])  # (B, V)
+    aggregated = colour_sgm_cost(images, K, c2w, planes, window, p1, p2)  # (B, V, D, H, W)
+    return aggregated.min(2).values.mean((-2, -1))  # (B, V)
 
 
 def sweep_partner_depth(depth, K, c2w):
@@ -1161,12 +1178,8 @@ def sweep_partner_depth(depth, K, c2w):
     X = lift_depth(depth, K, eye)  # (B, Vc, H, W, 3) in camera v
     Xu = torch.einsum("bvij,bvhwj->bvhwi", to_partner[..., :3, :3], X) + to_partner[
         :, :, None, None, :3, 3]  # (B, Vc, H, W, 3) in camera u
-    in_front = Xu[..., 2] > 1e-3
-    z = torch.where(in_front, Xu[..., 2], torch.ones_like(Xu[..., 2]))
     Ku = K[:, partners][:, :, None, None]  # (B, Vc, 1, 1, 3, 3)
-    u = Ku[..., 0, 0] * Xu[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
-    v = Ku[..., 1, 1] * Xu[..., 1] / z + Ku[..., 1, 2]
-    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # (B, Vc, H, W, 2)
+    z, grid, in_front = partner_pixels(Xu, Ku, H, W)  # (B, Vc, H, W), (.., 2), (B, Vc, H, W)
     seen = F.grid_sample(depth[:, partners].flatten(0, 1)[:, None], grid.flatten(0, 1),
                          mode="nearest", padding_mode="border", align_corners=False)
     inside = in_front & (grid.abs() < 1).all(-1)
@@ -1178,9 +1191,9 @@ def stereo_depth(images, K, c2w, depth, near, far, n_planes=STEREO_PLANES, windo
                  min_agreement=STEREO_MIN_AGREEMENT):
     """Two-view stereo depth for the context views (depth_stereo), fused into the head's depth.
 
-    1. Stereo: the plane sweep of judge_terms (full resolution, each colour channel normalised
-       on its own, window x window, n_planes inverse-depth planes in [near, far]) with the given
-       cameras, its matching cost 1 - cost aggregated semi-globally (sgm_aggregate, p1, p2), and
+    1. Stereo: the plane sweep of judge_terms (colour_sgm_cost: full resolution, each colour
+       channel normalised on its own, window x window, n_planes inverse-depth planes in [near,
+       far]) with the given cameras, its matching cost aggregated semi-globally (p1, p2), and
        each pixel's depth the plane of least aggregated cost (semi-global matching, Hirschmuller
        2008).
     2. Left-right check (as SGM's): a pixel keeps its stereo depth where, moved into its
@@ -1198,11 +1211,8 @@ def stereo_depth(images, K, c2w, depth, near, far, n_planes=STEREO_PLANES, windo
     pixels; c2w (B, Vc, 4, 4); depth (B, Vc, H, W) the head's -> fused depth (B, Vc, H, W).
     """
     planes = sweep_planes(near, far, n_planes, images)  # (D,)
-    g = torch.stack([local_normalise(images[:, :, i : i + 1], window)
-                     for i in range(images.shape[2])], 2)  # (B, Vc, 3, H, W), one per channel
-    cost = sweep_normalised(g, K, c2w, planes, window)  # (B, Vc, D, H, W)
-    aggregated = sgm_aggregate(1 - cost.flatten(0, 1), p1, p2).unflatten(0, cost.shape[:2])
-    stereo = planes[aggregated.argmin(2)]  # (B, Vc, H, W)
+    aggregated = colour_sgm_cost(images, K, c2w, planes, window, p1, p2)  # (B, Vc, D, H, W)
+    stereo = planes[aggregated.argmin(2)]  # (B, Vc, H, W): each pixel at its least-cost plane
     inverse, partner, inside = sweep_partner_depth(stereo, K, c2w)
     step = (1 / near - 1 / far) / (n_planes - 1)  # one plane step of inverse depth
     agree = inside & ((inverse - 1 / partner).abs() <= tolerance * step)  # (B, Vc, H, W)

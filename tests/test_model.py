@@ -557,24 +557,28 @@ def test_judge_terms_is_the_aggregated_colour_sweep():
 
 def test_sweep_partner_depth_of_a_plane_seen_by_a_sideways_step():
     """sweep_partner_depth against geometry worked by hand: a fronto-parallel plane at depth 2
-    seen by view 0 and by view 1 moved 0.3 along x (focal 30): each pixel of view 0 lands 30 *
-    0.3 / 2 = 4.5 px to its left in view 1 at the same depth 2, so it is inside there from
-    column 4 on (its centre x + 0.5 - 4.5 >= 0); view 1's pixels land 4.5 px to the right."""
+    seen by view 0 and by view 1 moved 0.4 along x (focal 30): each pixel of view 0 lands
+    30 * 0.4 / 2 = 6 px to its left in view 1 at the same depth 2 (column x on the centre of
+    column x - 6, inside from column 6 on), and view 1's pixels 6 px to the right (inside up to
+    column 25). The partner's depth is read at the pixel landed on: a column ramp given as view
+    1's map comes back shifted by 6 columns."""
     K = render.intrinsics(*torch.tensor([30.0, 30.0, 16.0, 16.0])).expand(1, 2, 3, 3)
     c2w = torch.eye(4).repeat(1, 2, 1, 1)
-    c2w[0, 1, 0, 3] = 0.3
+    c2w[0, 1, 0, 3] = 0.4
     depth = torch.full((1, 2, 32, 32), 2.0)
-    inverse, partner, inside = sweep_partner_depth(depth, K, c2w)
+    inverse, _, inside = sweep_partner_depth(depth, K, c2w)
     assert torch.allclose(inverse, torch.full_like(inverse, 0.5), atol=1e-6)
-    assert torch.equal(partner, depth)
     columns = torch.arange(32)
-    assert torch.equal(inside[0, 0], (columns >= 4).expand(32, 32))
-    assert torch.equal(inside[0, 1], (columns + 0.5 + 4.5 < 32).expand(32, 32))
+    assert torch.equal(inside[0, 0], (columns >= 6).expand(32, 32))
+    assert torch.equal(inside[0, 1], (columns <= 25).expand(32, 32))
+    ramp = depth.clone()
+    ramp[:, 1] = 2.0 + columns / 100  # (32,) per row: view 1's map, read by view 0's pixels
+    _, partner, _ = sweep_partner_depth(ramp, K, c2w)  # view 0 still lifted at depth 2
+    assert torch.allclose(partner[0, 0, :, 6:], ramp[0, 1, :, :-6])
     far = depth.clone()
     far[:, 1] = 4.0  # view 1 says the plane is twice as far: its partner sees inverse 1 / 4
-    inverse, partner, _ = sweep_partner_depth(far, K, c2w)
+    inverse, _, _ = sweep_partner_depth(far, K, c2w)
     assert torch.allclose(inverse[:, 1], torch.full_like(inverse[:, 1], 0.25), atol=1e-6)
-    assert torch.equal(partner[:, 0], far[:, 1])
 
 
 def room_depth_pair(seed=0, gap=10):

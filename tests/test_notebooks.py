@@ -5,7 +5,7 @@
 Each notebook is executed with nbclient in a fresh python3 kernel, from notebooks/ as its working
 directory, with NAS3R_QUICK=1 (the same cells, smaller budgets: a few training steps, fewer scenes
 and Adam steps); the saved notebooks are not modified. A few minutes for all four on a 2-core
-CPU (the whole test suite took 434 s in a clean-clone CI run). Training runs write to
+CPU (the whole test suite took 458 s in a clean-clone CI run). Training runs write to
 runs/notebook_0*_quick/ (ignored by git). Besides running without an
 error, each notebook's key printed result is checked: a property where one is cheap (the gradient
 check passes, a masked model's context outputs do not move when the targets change), else that the
