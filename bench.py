@@ -11,13 +11,11 @@ Sections
                    at 64^2, 128^2 and 224^2, one camera, SH degree 3: random Gaussians filling the
                    view between z = 2 and 6 with scales near 0.027 (the distribution of the gsplat
                    CPU peer benchmark, so the numbers compare).
-  model            the tiny preset's forward + backward at B = 4, V = 3, 64^2 (and the plain
-                   model's), its evaluation-mode forward with the preset's pose refinement (grid
-                   search, every start surviving, final judge) and stereo depth, without the
-                   stereo depth, with the grid's first preset (2 survivors, no judge), with the 6
-                   restarts instead, with neither and without the refinement,
-                   and the parameters and 2-view GMac of the full-scale presets beside the
-                   paper's numbers.
+  model            the tiny run's model (with beyond_paper.py's measures) and the plain NAS3R
+                   at that size: training-mode forward + backward and evaluation-mode forward
+                   at B = 4, V = 3, 64^2 (the two forwards cost the same); the test-time
+                   bundle adjustment; the full-scale presets' parameters and 2-view GMac
+                   beside the paper's numbers.
   training_render  the renderer as train.py uses it: B = 4 scenes, 1 target view each,
                    N = 2 * 64 * 64 Gaussians per scene (one per context pixel, small, dense and
                    overlapping, lifted from two context views' depth maps), 64^2, SH degree 0 and 1.
@@ -194,67 +192,60 @@ def bench_training_render(args):
         _row(f"training regime, SH degree {degree}", r)
 
 
+def time_forward(model, images, reps, sync, backward=True):
+    """Median forward (and backward) wall time in ms of model(images, n_context=2)."""
+    forward, back = [], []
+    for _ in range(reps + 1):  # the first run warms up
+        sync()
+        t0 = time.perf_counter()
+        out = model(images, n_context=2)
+        sync()
+        t1 = time.perf_counter()
+        if backward:
+            outputs = (out.c2w, out.means, out.scales, out.opacities, out.sh)
+            sum(x.square().mean() for x in outputs).backward()
+            sync()
+        forward.append(t1 - t0)
+        back.append(time.perf_counter() - t1)
+    return 1e3 * statistics.median(forward[1:]), 1e3 * statistics.median(back[1:])
+
+
 def bench_model(args):
-    """The tiny preset's forward + backward (B = 4, V = 3 at 64^2), beside the same model without
-    its measures (cost volume, context baseline, pose refinement); its evaluation-mode forward
-    with the preset's pose refinement (grid search, every start surviving, final judge) and stereo
-    depth, without the stereo depth, with the grid's first preset (2 survivors, no judge), with
-    the 6 restarts instead, with neither and without the refinement; and the full-scale presets'
-    parameters and 2-view GMac beside the paper's Tab. "Inference efficiency"."""
+    """The tiny run's model (with beyond_paper.py's measures) and the plain NAS3R at the same
+    size: forward + backward in training mode and the forward in evaluation mode (which must
+    cost the same: model.eval() runs nothing extra), B = 4, V = 3 at 64^2; the test-time bundle
+    adjustment's time beside them; and the full-scale presets' parameters and 2-view GMac
+    beside the paper's Tab. "Inference efficiency"."""
+    import beyond_paper
     import nas3r
+    import train
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     images = torch.rand(4, 3, 3, 64, 64, device=device)  # (B, V, 3, H, W)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     tiny = nas3r.PRESETS["tiny"]
-    variants = {"tiny preset": tiny,  # and the paper's plain model at the same size, beside it
-                "tiny, plain (no measures)": dataclasses.replace(
-                    tiny, correlation_radius=0, correlation_symmetric=False, context_baseline=0.0,
-                    pose_refine_steps=0)}
-    print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64")
-    for name, config in variants.items():
+    print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64, times in ms")
+    for name, measures in (("tiny run (beyond_paper measures)", train.TINY_MEASURES),
+                           ("tiny, plain NAS3R", beyond_paper.TinyScaleConfig())):
         torch.manual_seed(0)
-        model = nas3r.NAS3R(config).to(device)
-        forward, backward = [], []
-        for _ in range((args.reps or 5) + 1):  # the first run warms up
+        model = beyond_paper.build_model(tiny, measures).to(device)
+        n = sum(p.numel() for p in model.parameters()) / 1e6
+        fwd, bwd = time_forward(model.train(), images, args.reps or 5, sync)
+        with torch.no_grad():
+            eval_fwd, _ = time_forward(model.eval(), images, args.reps or 5, sync, backward=False)
+        print(f"{name:34s} {n:.2f} M parameters: train forward {fwd:7.1f}, backward {bwd:7.1f}"
+              f" | eval forward {eval_fwd:7.1f}", flush=True)
+    with torch.no_grad():
+        out = model(images, n_context=2)
+        times = []
+        for _ in range((args.reps or 5) + 1):
             sync()
             t0 = time.perf_counter()
-            out = model(images, n_context=2)
+            beyond_paper.bundle_adjusted(out, images, 2, tiny.near, tiny.far)
             sync()
-            t1 = time.perf_counter()
-            outputs = (out.c2w, out.means, out.scales, out.opacities, out.sh)
-            sum(x.square().mean() for x in outputs).backward()
-            sync()
-            forward.append(t1 - t0)
-            backward.append(time.perf_counter() - t1)
-        fwd, bwd = statistics.median(forward[1:]), statistics.median(backward[1:])
-        print(f"{name:28s} {nas3r.count_params(config) / 1e6:.2f} M parameters: forward "
-              f"{fwd * 1e3:.1f} ms, backward {bwd * 1e3:.1f} ms, total {(fwd + bwd) * 1e3:.1f} ms")
-    # evaluation mode: the pose refinement (pose_refine_steps) runs there only
-    variants = (("preset", {}),  # the grid, every start surviving, the final judge, stereo depth
-                ("no stereo depth", dict(depth_stereo=False)),
-                ("grid, 2 survivors", dict(pose_refine_survivors=2, pose_refine_judge=False)),
-                ("6 restarts", dict(pose_refine_starts=6, pose_refine_grid=0,
-                                    pose_refine_survivors=2, pose_refine_judge=False)),
-                ("neither", dict(pose_refine_grid=0, pose_refine_judge=False)),
-                ("no refinement", dict(pose_refine_steps=0)))
-    for label, changes in variants:
-        torch.manual_seed(0)
-        model = nas3r.NAS3R(dataclasses.replace(tiny, **changes)).to(device).eval()
-        times = []
-        with torch.no_grad():
-            for _ in range((args.reps or 5) + 1):
-                sync()
-                t0 = time.perf_counter()
-                model(images, n_context=2)
-                sync()
-                times.append(time.perf_counter() - t0)
-        c = model.config
-        print(f"{'tiny, eval mode':28s} {label:18s} (steps {c.pose_refine_steps}, starts "
-              f"{c.pose_refine_starts}, grid {c.pose_refine_grid}, survivors "
-              f"{c.pose_refine_survivors}, judge {c.pose_refine_judge}, stereo "
-              f"{c.depth_stereo}): forward "
-              f"{statistics.median(times[1:]) * 1e3:.1f} ms")
+            times.append(time.perf_counter() - t0)
+    print(f"{'test-time bundle adjustment':34s} 40 steps (beyond_paper.bundle_adjust): "
+          f"{1e3 * statistics.median(times[1:]):7.1f}")
     print(f"\n{'preset':8s} {'params (M)':>11s} {'paper':>8s} {'GMac 2 views':>13s} {'paper':>8s}")
     paper = {"vggt": (1223.2, 607.65), "mast3r": (613.47, 404.52)}
     for name, (p_params, p_gmac) in paper.items():
@@ -270,9 +261,10 @@ SECTIONS = {
 }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None):
+    import train  # its parser: a bad argument is one line on stderr
+    parser = train.OneLineParser(description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", choices=sorted(SECTIONS), action="append",
                         help="run only this section (repeatable); default: all")
     parser.add_argument("--quick", action="store_true", help="smaller cases, 3 repeats")
@@ -281,7 +273,7 @@ def main():
     parser.add_argument("--threads", type=int, default=os.cpu_count(),
                         help="torch threads (default: all cores)")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: one case, in a subprocess
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     args.reps = args.reps or (3 if args.quick else 7)
     if args.case:
         return _case_main(args)
@@ -295,4 +287,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    import train
+    train.cli(main, sys.argv[1:])

@@ -12,9 +12,10 @@ this module also returns are ground truth used only for evaluation. Three parts:
      camera turns (yaw plus a slow wobble) and steps (forward to sideways).
    - "turntable", in the manner of DTU: an object with small satellites on a floor inside a
      textured backdrop, the cameras on an arc looking at its centre.
-   FINDINGS.md measured that at small resolution a yaw and a sideways step look alike when all
-   surfaces are far: the defaults here put near objects in front of far walls (parallax), use
-   50-75 degree fields of view, turn 0.4-1.2 degrees per frame and orbit turntables, at 64 x 64.
+   At small resolution a yaw and a sideways step look alike when all surfaces are far (the
+   rotation/translation ambiguity of small, narrow-view motions): the defaults put near objects
+   in front of far walls (parallax), use 50-75 degree fields of view, turn 0.4-1.2 degrees per
+   frame and orbit turntables, at 64 x 64.
    Textures live in world space (3D), so every view sees the same surface colour: multi-octave
    value noise (Perlin 1985), checkers, stripes and colour blobs, times fine-grain noise, shaded
    by a view-independent half-Lambert term. Default z-depths: rooms about 1.1-10.6 units
@@ -23,8 +24,8 @@ this module also returns are ground truth used only for evaluation. Three parts:
    et al. 2024), NeRF/Blender (Mildenhall et al. 2020), instant-ngp (Mueller et al. 2022), LLFF
    (Mildenhall et al. 2019) and a plain folder of photos; `load_scenes` detects the format and
    `resize_crop` fits a scene to the model resolution with K adjusted.
-3. `ViewSampler` picks context and target frames with NAS3R's frame-gap curriculum (DESIGN.md
-   sec. 5); `TrainStream` turns a source into one deterministic `Batch` per training step.
+3. `ViewSampler` picks context and target frames with NAS3R's frame-gap curriculum (the
+   authors' code); `TrainStream` turns a source into one deterministic `Batch` per training step.
 
 Pipeline:  source (ProceduralDataset | ChunkDataset | SceneList) -> ViewSampler picks frames
 -> source.scene(i, frames) -> random horizontal flip -> make_batch -> Batch (B, V, 3, H, W).
@@ -139,7 +140,7 @@ def make_batch(scenes, n_context, frames=None):
 
 
 def hflip(scene):
-    """Mirror a scene left-right, cameras included (the 50% flip of DESIGN.md sec. 5).
+    """Mirror a scene left-right, cameras included (the paper's 50% flip).
 
     Mirroring the world by S = diag(-1, 1, 1, 1) and every camera frame by S maps camera
     coordinates (x, y, z) to (-x, y, z): pixel u goes to W - u when cx goes to W - cx. The
@@ -759,7 +760,7 @@ class ProceduralDataset:
 
 @dataclass
 class ViewSampler:
-    """Context and target frames of one scene, with NAS3R's frame-gap curriculum (DESIGN.md sec. 5).
+    """Context and target frames of one scene, with NAS3R's frame-gap curriculum (authors' code).
 
     The outer context frames are `gap` frames apart, gap uniform in [gap_min, gap_max]; both
     bounds ramp linearly from *_start to *_end over ramp_steps (the paper, on 30 fps video:
@@ -982,7 +983,7 @@ def read_image(path, background=None):
     try:
         array = iio.imread(path)
     except Exception as err:  # imageio raises many types; name the file whatever went wrong
-        raise ValueError(f"{path}: cannot decode image ({err})") from err
+        raise ValueError(f"{path}: not a readable image file ({type(err).__name__})") from err
     return _rgb(_float_image(array, path), background)
 
 
@@ -1214,12 +1215,32 @@ def load_ngp(path, image_size=None):
     return _fit(Scene(images, c2w, K, None, file.parent.name), image_size)
 
 
-def _image_files(folder):
+def image_files(folder):
     return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
+def llff_folder(root, factor, image_size, full_h, full_w):
+    """The LLFF image folder to read: images_{factor} when a factor is given; else images/ where
+    it exists; else, of the downsampled copies images_N/ there, the smallest that still covers
+    image_size (the full-resolution h, w of poses_bounds.npy divided by N), or the largest copy."""
+    if factor is not None:
+        folder = root / f"images_{factor}"
+        if not folder.is_dir():
+            raise FileNotFoundError(f"--llff-factor {factor}: {folder} not found")
+        return folder
+    if (root / "images").is_dir():
+        return root / "images"
+    copies = sorted((int(p.name[7:]), p) for p in root.glob("images_*")
+                    if p.is_dir() and p.name[7:].isdigit())
+    if not copies:
+        raise FileNotFoundError(f"{root}: no images/ or images_N/ folder beside poses_bounds.npy")
+    need_h, need_w = image_size or (full_h, full_w)
+    covering = [p for n, p in copies if full_h / n >= need_h and full_w / n >= need_w]
+    return covering[-1] if covering else copies[0][1]
+
+
 def load_llff(path, factor=None, image_size=None):
-    """LLFF forward-facing captures: poses_bounds.npy with images/ or images_{factor}/.
+    """LLFF forward-facing captures: poses_bounds.npy with images/ or images_N/ (llff_folder).
 
     poses_bounds.npy is (N, 17): a 3x5 matrix per image, row-major, [R | t | hwf], then near and
     far bounds (unused here). R's columns are the camera's [down, right, back] axes in the world;
@@ -1234,10 +1255,8 @@ def load_llff(path, factor=None, image_size=None):
     arr = np.load(file)
     if arr.ndim != 2 or arr.shape[1] != 17:
         raise ValueError(f"{file}: expected shape (N, 17), got {arr.shape}")
-    folder = root / ("images" if factor is None else f"images_{factor}")
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: image folder not found")
-    files = _image_files(folder)
+    folder = llff_folder(root, factor, image_size, arr[0, 4], arr[0, 9])
+    files = image_files(folder)
     if len(files) != len(arr):
         raise ValueError(f"{folder}: {len(files)} images for {len(arr)} poses in {file}")
     images = _stack_images([read_image(f) for f in files], files)
@@ -1254,7 +1273,7 @@ def load_image_folder(path, image_size=None):
     folder = Path(path)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: image folder not found")
-    files = _image_files(folder)
+    files = image_files(folder)
     if not files:
         raise ValueError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     images = [read_image(f, (1.0, 1.0, 1.0)) for f in files]
@@ -1291,7 +1310,7 @@ def load_scenes(path, split="train", image_size=None, background=(1.0, 1.0, 1.0)
         return iter([load_ngp(path, image_size)])
     if (path / "poses_bounds.npy").is_file():
         return iter([load_llff(path, factor, image_size)])
-    if _image_files(path):
+    if image_files(path):
         return iter([load_image_folder(path, image_size)])
     raise ValueError(f"{path}: unknown dataset format; expected pixelSplat chunks "
                      f"({split}/*.torch), transforms_{split}.json, transforms.json, "

@@ -1,28 +1,30 @@
 """eval.py: from a checkpoint to the numbers of the paper's tables, to pictures and to exports.
 
-The protocol (DESIGN.md sec. 7), for every scene of an evaluation index
+The protocol, for every scene of an evaluation index
 {scene name: {"context": [i, j, ...], "target": [k, ...]}}:
 
   1. the model sees the context and target images and predicts every view's camera and the
      context views' depth and 3D Gaussians (nas3r.py);
   2. the targets are rendered with their *predicted* cameras, without test-time alignment to
-     the ground truth (render.py); a model with pose_refine_steps refines its own cameras
-     photometrically first (nas3r.refine_poses, no ground truth; the notes say so);
+     the ground truth (train.render_targets);
   3. novel views: PSNR, SSIM (Wang et al. 2004) and LPIPS (Zhang et al. 2018) against the real
      target images, all on images clipped to [0, 1];
   4. pose: the relative pose of the last context view w.r.t. the first, predicted against ground
      truth: rotation error, translation-direction error, their maximum, and its AUC at 5, 10 and
      20 degrees (the protocol of SuperGlue, Sarlin et al. 2020, used on RE10K since);
   5. depth, where the data has it: abs-rel and tau < 1.25 after per-image median scaling, since
-     predictions are only defined up to scale.
+     predictions are only defined up to scale, and the per-scene correlation with the truth
+     (a depth that is one template for every scene correlates about 0).
 
-Every number stands beside a baseline that needs no learning, which is what makes numbers from
-small scenes honest (FINDINGS.md): for pose the data's constant prior (identity rotation plus the
-training split's mean translation direction), for novel views the nearest context image copied
-as the "rendering", for depth a constant map. Where the index spans several frame gaps (or
-carries overlap labels) the table is repeated per bin. LPIPS needs pretrained VGG16 and LPIPS
-weights (find_lpips_weights says where they are looked for); without them it reads n/a, never
-a made-up number.
+The network alone is always the first column. A test-time measure (beyond_paper.py: the
+photometric bundle adjustment of --bundle-adjust-steps) is applied to the network's output only
+when asked for, and reported in its own column, never in the network's. Every number stands
+beside a baseline that needs no learning, which is what makes numbers from small scenes honest:
+for pose the data's constant prior (identity rotation plus the training split's mean translation
+direction; identity with no translation has no direction and would score 0), for novel views the
+nearest context image copied as the "rendering", for depth a constant map. Where the index spans
+several frame gaps (or carries overlap labels) the table is repeated per bin. LPIPS needs
+pretrained VGG16 and LPIPS weights (train.find_lpips_weights); without them it reads n/a.
 
 Pictures: render | target | error strips, depth maps with a colour bar, predicted against
 ground-truth camera frustums (the paper's pose-trajectory figure) and a fly-through GIF along a
@@ -31,24 +33,20 @@ standard 3DGS .ply (Kerbl et al. 2023) and the predicted cameras as an instant-n
 transforms.json.
 
     python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
+    python eval.py --ckpt runs/tiny/ckpt.pt --bundle-adjust-steps 40   # + a test-time measure
     python eval.py --ckpt runs/tiny/ckpt.pt --split val           # train.py's validation scenes
-    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-steps 0 # without the refinement
-    python eval.py --ckpt runs/tiny/ckpt.pt --pose-refine-grid 0  # ... or without its grid search
     python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
     python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
 
-The first writes RUN/eval/metrics.json, a table per gap and pictures of 4 scenes; for the tiny
-preset (30 procedural scenes at 64 x 64) it took 40 s on a shared 2-core CPU before the pose
-refinement, whose 40 steps and grid search add to it (README, "What to expect").
-
+Each writes metrics.json, its tables and pictures of 4 scenes into a folder of its own,
+RUN/eval/<what was evaluated> (or --out), and refuses to overwrite an earlier one unless asked.
 Shapes and camera conventions (B, V, Vc, Vt, N, M, H, W; OpenCV c2w; K in pixels; wxyz
 quaternions; z-depth) are those written once in render.py's docstring.
 """
-import argparse
 import dataclasses
-import importlib.util
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -56,13 +54,14 @@ import imageio.v3 as iio
 import matplotlib
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 from matplotlib.figure import Figure
 
+import beyond_paper
 import data
 import nas3r
 import render
+import train
 
 # ----------------------------------------------------------------------------- image metrics
 
@@ -119,145 +118,6 @@ def ssim(pred, target, window=11, sigma=1.5):
     return ssim_map.reshape(*pred.shape[:-3], -1).mean(-1)  # (..., C*H'*W') -> (...)
 
 
-# ----------------------------------------------------------------------------- LPIPS
-
-VGG16_FILE = "vgg16-397923af.pth"  # torchvision's ImageNet VGG16, its name in the torch hub cache
-LPIPS_LIN_FILE = "lpips_vgg_v0.1.pth"  # the lpips package's weights/v0.1/vgg.pth, renamed
-VGG16_LAYERS = (64, 64, "pool", 128, 128, "pool", 256, 256, 256, "pool",
-                512, 512, 512, "pool", 512, 512, 512)  # VGG16 "D" up to conv5_3 (Simonyan 2015)
-LPIPS_TAPS = (3, 8, 15, 22, 29)  # `features` indices of relu1_2, 2_2, 3_3, 4_3 and 5_3
-LPIPS_CHANNELS = (64, 128, 256, 512, 512)  # VGG16 width at each tap
-
-
-def vgg16_features():
-    """VGG16 conv layers up to relu5_3 with torchvision's indices (features.0 ... features.28)."""
-    layers, c_in = [], 3
-    for c in VGG16_LAYERS:
-        if c == "pool":
-            layers.append(nn.MaxPool2d(2, 2))
-        else:
-            layers += [nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU()]
-            c_in = c
-    return nn.Sequential(*layers)
-
-
-def _lpips_package_weights():
-    """weights/v0.1/vgg.pth of an installed `lpips` package, located without importing it."""
-    spec = importlib.util.find_spec("lpips")
-    if spec is None or spec.origin is None:
-        return None
-    return Path(spec.origin).parent / "weights" / "v0.1" / "vgg.pth"
-
-
-def find_lpips_weights(vgg_path=None, lin_path=None):
-    """Locate the two LPIPS weight files. Returns (vgg_file, lin_file, reason); reason is '' when
-    both exist, else a sentence saying what is missing, where it was looked for and what to do.
-
-    vgg_path: torchvision's VGG16 file, or a folder holding VGG16_FILE and LPIPS_LIN_FILE (or
-    the lpips package's name for it, vgg.pth). lin_path: the LPIPS v0.1 lin-layer file. Without
-    paths the torch hub cache is searched (torch.hub.get_dir()/checkpoints, which honours
-    TORCH_HOME), and for the lin layers also an installed `lpips` package. A path given but
-    absent is an error.
-    """
-    for arg, p in (("vgg_path", vgg_path), ("lin_path", lin_path)):
-        if p is not None and not Path(p).exists():
-            raise FileNotFoundError(f"LPIPS {arg}: no such file or folder: {p}")
-    hub = Path(torch.hub.get_dir()) / "checkpoints"
-    if vgg_path is not None and Path(vgg_path).is_dir():  # one folder holding both files
-        folder = Path(vgg_path)
-        vgg_candidates, lin_candidates = [folder / VGG16_FILE], [folder / LPIPS_LIN_FILE,
-                                                                  folder / "vgg.pth"]
-    else:
-        vgg_candidates = [Path(vgg_path) if vgg_path is not None else hub / VGG16_FILE]
-        lin_candidates = [hub / LPIPS_LIN_FILE, _lpips_package_weights()]
-    if lin_path is not None:
-        lin_candidates = [Path(lin_path)]
-    lin_candidates = [p for p in lin_candidates if p is not None]
-    vgg_file = next((p for p in vgg_candidates if p.is_file()), None)
-    lin_file = next((p for p in lin_candidates if p.is_file()), None)
-    missing = []
-    if vgg_file is None:
-        missing.append(f"VGG16 weights (looked for {', '.join(map(str, vgg_candidates))})")
-    if lin_file is None:
-        missing.append(f"LPIPS lin layers (looked for {', '.join(map(str, lin_candidates))})")
-    if not missing:
-        return vgg_file, lin_file, ""
-    return vgg_file, lin_file, (
-        f"LPIPS unavailable: missing {'; '.join(missing)}. Put torchvision's {VGG16_FILE} and "
-        f"the lpips package's weights/v0.1/vgg.pth (as {LPIPS_LIN_FILE}) into {hub}, or pass "
-        f"their folder")
-
-
-class LPIPS(nn.Module):
-    """LPIPS v0.1 distance with a VGG16 trunk (Zhang et al. 2018), frozen and differentiable.
-
-    Images in [0, 1] go to [-1, 1], are shifted and scaled by the LPIPS constants and pass through
-    VGG16 up to relu5_3. At the five taps the features are unit-normalised over channels, their
-    squared difference is weighted per channel by a learned 1x1 conv (the "lin" layers) and
-    averaged over space; the five numbers are summed. The parameters are frozen, gradients reach
-    the images: train.py uses it as a loss. Needs H, W >= 16 (four poolings before relu5_3).
-    """
-
-    def __init__(self):
-        super().__init__()
-        self.features = vgg16_features()
-        self.lins = nn.ModuleList(nn.Conv2d(c, 1, 1, bias=False) for c in LPIPS_CHANNELS)
-        # ScalingLayer of LPIPS v0.1: the ImageNet mean/std expressed for inputs in [-1, 1]
-        self.register_buffer("shift", torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1),
-                             persistent=False)
-        self.register_buffer("scale", torch.tensor([0.458, 0.448, 0.450]).view(1, 3, 1, 1),
-                             persistent=False)
-        self.requires_grad_(False)
-        self.eval()
-
-    @classmethod
-    def load(cls, vgg_path=None, lin_path=None):
-        """The LPIPS module with pretrained weights, or None when they are absent (the reason:
-        find_lpips_weights(vgg_path, lin_path)[2]). Never a module with made-up weights."""
-        vgg_file, lin_file, reason = find_lpips_weights(vgg_path, lin_path)
-        if reason:
-            return None
-        module = cls()
-        module.load_weights(vgg_file, lin_file)
-        return module
-
-    def load_weights(self, vgg_file, lin_file):
-        """Load torchvision-format VGG16 (features.N.weight/bias) and lpips-format lin layers
-        (linI.model.1.weight, (1, C, 1, 1)); torch.load with weights_only=True runs no code."""
-        vgg = torch.load(vgg_file, map_location="cpu", weights_only=True)
-        lin = torch.load(lin_file, map_location="cpu", weights_only=True)
-        features = {k[len("features."):]: v for k, v in vgg.items() if k.startswith("features.")}
-        lins = {f"{i}.weight": lin.get(f"lin{i}.model.1.weight") for i in range(len(self.lins))}
-        try:
-            self.features.load_state_dict(features)
-        except RuntimeError as e:
-            raise ValueError(f"{vgg_file}: expected torchvision VGG16 weights: {e}") from None
-        if any(v is None for v in lins.values()):
-            raise ValueError(f"{lin_file}: expected lpips keys lin0.model.1.weight ... lin4, "
-                             f"got {sorted(lin)[:6]}")
-        try:
-            self.lins.load_state_dict(lins)
-        except RuntimeError as e:
-            raise ValueError(f"{lin_file}: lin-layer shapes do not match VGG16: {e}") from None
-
-    def forward(self, pred, target):
-        """pred, target: (..., 3, H, W) in [0, 1]. Returns the LPIPS distance (...)."""
-        _check_image_pair(pred, target, min_size=16)
-        lead, (H, W) = pred.shape[:-3], pred.shape[-2:]
-        x = torch.cat([pred.reshape(-1, 3, H, W), target.reshape(-1, 3, H, W)])  # (2B, 3, H, W)
-        x = ((2 * x - 1) - self.shift) / self.scale
-        lin_at = dict(zip(LPIPS_TAPS, self.lins))
-        dist = 0
-        for i, layer in enumerate(self.features):
-            x = layer(x)
-            if i in lin_at:
-                # unit length over channels; vector_norm's gradient is 0, not NaN, at zero
-                f = x / (torch.linalg.vector_norm(x, dim=1, keepdim=True) + 1e-10)
-                f_pred, f_target = f.chunk(2)  # (B, C, h, w) each
-                dist = dist + lin_at[i]((f_pred - f_target).square()).mean(dim=(1, 2, 3))  # (B,)
-        return dist.reshape(lead)
-
-
 # ----------------------------------------------------------------------------- pose metrics
 
 
@@ -296,7 +156,7 @@ def translation_error(t_pred, t_gt, eps=1e-12):
 
 
 def pose_errors(c2w_pred, c2w_gt):
-    """Errors of the last view's pose relative to the first, in degrees (DESIGN.md sec. 7).
+    """Errors of the last view's pose relative to the first, in degrees (module docstring).
 
     c2w_pred, c2w_gt: (..., V, 4, 4), V >= 2. Returns a dict of (...) tensors: "rot", "trans" and
     "pose" = max(rot, trans). Invariant to a rigid transform of either trajectory and to scaling
@@ -570,7 +430,7 @@ def _to_uint8(image):
     return (np.clip(image, 0, 1) * 255).round().astype(np.uint8)
 
 
-def _upscale(image, min_size=192):
+def _upscale(image, min_size=256):
     """Nearest-neighbour upscaling so that 32 or 64 pixel images are visible in a viewer."""
     k = max(1, min_size // image.shape[0])
     return image.repeat(k, axis=0).repeat(k, axis=1)
@@ -589,6 +449,19 @@ def error_strip(pred, target):
     e = matplotlib.colormaps["magma"](err)[..., :3]  # (V, H, W, 3)
     rows = [np.concatenate([p[v], t[v], e[v]], axis=1) for v in range(len(p))]
     return _upscale(_to_uint8(np.concatenate(rows, axis=0)))
+
+
+def save_error_strip(path, pred, target, name=""):
+    """Labelled rows of render | target | error, one per target view (PNG, about 280 px a
+    panel): the error is ERROR_GAIN x the channel-mean absolute error in the magma colour map.
+    pred, target (Vt, 3, H, W) in [0, 1]."""
+    p = pred.permute(0, 2, 3, 1).detach().cpu().float().numpy()  # (V, H, W, 3)
+    t = target.permute(0, 2, 3, 1).detach().cpu().float().numpy()
+    err = matplotlib.colormaps["magma"](np.clip(ERROR_GAIN * np.abs(p - t).mean(-1), 0, 1))
+    panels = [[p[v], t[v], err[v, ..., :3]] for v in range(len(p))]
+    train.save_image_grid(path, panels, ["render, predicted camera", "target",
+                                         f"{ERROR_GAIN} x |error|"],
+                          [f"target {v}" for v in range(len(p))], f"scene {name}".strip())
 
 
 def depth_figure(pred, gt=None, images=None, path=None):
@@ -616,7 +489,7 @@ def depth_figure(pred, gt=None, images=None, path=None):
     for v, row in enumerate(axes):
         for ax, (title, maps) in zip(row, columns):
             shown = ax.imshow(maps[v].numpy(), cmap="viridis", vmin=vmin, vmax=vmax)
-            ax.set_title(f"{title}, view {v}", fontsize=8)
+            ax.set_title(f"{title}, view {v}", fontsize=10)
             ax.set_axis_off()
     fig.colorbar(shown, ax=axes, label=label)
     if path is not None:
@@ -677,8 +550,8 @@ def camera_figure(c2w_pred, K, image_size, c2w_gt=None, path=None):
         x, y, z = c2w[:, :3, 3].numpy().T
         ax.plot(x, z, -y, "o-", color=color, lw=width, ms=3, label=label)
     _equal_axes(ax, torch.cat([centres, centres + size, centres - size]))
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(title, fontsize=9)
+    ax.legend(loc="upper left", fontsize=10)
+    ax.set_title(title, fontsize=10)
     if path is not None:
         fig.savefig(path, dpi=100)
     return fig
@@ -770,10 +643,10 @@ def index_batches(source, entries, batch_size=8):
 
 
 def pose_prior_from_dataset(source, index, n_scenes=100):
-    """The data's constant pose prior (DESIGN.md sec. 7): the mean ground-truth translation
-    direction of the last context camera in the first one's frame, over the first n_scenes
-    scenes of a training source sampled like the index (scene s takes the outer context frames
-    of entry s mod len(index); scenes too short for them are skipped). Returns (3,)."""
+    """The data's constant pose prior: the mean ground-truth translation direction of the last
+    context camera in the first one's frame, over the first n_scenes scenes of a training source
+    sampled like the index (scene s takes the outer context frames of entry s mod len(index);
+    scenes too short for them are skipped). Returns (3,)."""
     pairs = [[e["context"][0], e["context"][-1]] for e in index.values() if e is not None]
     c2w = []
     for s in range(min(n_scenes, len(source))):
@@ -795,37 +668,16 @@ def nearest_context(context, target):
 
 
 def run_model(model, images, n_context, K=None):
-    """Model output and target renders.  images (B, V, 3, H, W); K (B, V, 3, 3) or None.
-    train.py's steps call its two halves (predict, render_targets), with the DDP-wrapped model
-    under torchrun.
-
-    The ground-truth K is passed only to a model built with known intrinsics (NAS3R-I); the
-    uncalibrated model predicts its own. The targets are rendered from the context Gaussians
-    with the targets' *predicted* cameras. Returns (NAS3ROutput, RenderOutput or None when
-    there are no targets).
-    """
-    out = predict(model, images, n_context, K)
-    if images.shape[1] == n_context:
-        return out, None
-    return out, render_targets(out, n_context, tuple(images.shape[-2:]))
+    """(NAS3ROutput, its targets rendered with their predicted cameras, or None without
+    targets). images (B, V, 3, H, W); K (B, V, 3, 3) reaches a NAS3R-I model only."""
+    out = train.predict(model, images, n_context, K)
+    return out, render_or_none(out, n_context, tuple(images.shape[-2:]))
 
 
-def predict(model, images, n_context, K=None):
-    """NAS3ROutput of the model (or the model inside DDP); K reaches a NAS3R-I model only, and
-    with n_context = V every view is a context view (model.reconstruct)."""
-    config = getattr(model, "module", model).config
-    K = K if config.known_intrinsics else None
-    if images.shape[1] == n_context:
-        return model.reconstruct(images, K)
-    return model(images, n_context=n_context, intrinsics=K)
-
-
-def render_targets(out, n_context, image_size):
-    """The context Gaussians of a NAS3ROutput rendered into its target cameras (views
-    n_context..) -> RenderOutput with color (B, Vt, H, W, 3)."""
-    w2c = render.invert_rigid(out.c2w[:, n_context:])  # (B, Vt, 4, 4)
-    return render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
-                            w2c, out.K[:, n_context:], image_size)
+def render_or_none(out, n_context, image_size):
+    if out.c2w.shape[1] == n_context:
+        return None
+    return train.render_targets(out, n_context, image_size)
 
 
 def batch_item(x, b):
@@ -844,27 +696,49 @@ def nvs_scores(pred, target, lpips):
     return scores
 
 
-def scene_scores(entry, batch, out, rendered, lpips, pose_prior):
-    """Model and baseline numbers of one scene; batch, out, rendered hold just that scene."""
-    nc, images = batch.n_context, batch.images[0]  # (V, 3, H, W)
-    model, baseline = {}, {}
+def depth_correlation(pred, gt):
+    """Pearson correlation of predicted with true depth over all valid pixels of one scene's
+    context maps, pred, gt (Vc, H, W): 1 for any positive multiple of the truth (scale-free),
+    undefined (None) for a constant map, about 0 for a depth that ignores the scene."""
+    ok = torch.isfinite(gt) & (gt > 0) & torch.isfinite(pred)
+    p, g = pred[ok].double(), gt[ok].double()
+    p, g = p - p.mean(), g - g.mean()
+    denominator = (p.norm() * g.norm()).item()
+    return (p * g).sum().item() / denominator if denominator > 1e-12 else None
+
+
+def side_scores(batch, out, rendered, lpips):
+    """One model's numbers on one scene (batch, out, rendered hold just that scene)."""
+    nc, images, scores = batch.n_context, batch.images[0], {}
     if rendered is not None:
         pred = rendered.color[0].permute(0, 3, 1, 2).clamp(0, 1)  # (Vt, 3, H, W)
-        nearest = images[nearest_context(entry["context"], entry["target"])]  # (Vt, 3, H, W)
-        model = nvs_scores(pred, images[nc:], lpips)
-        baseline = nvs_scores(nearest, images[nc:], lpips)
+        scores = nvs_scores(pred, images[nc:], lpips)
     if batch.c2w is not None:
-        gt = batch.c2w[0, :nc]  # (Vc, 4, 4)
-        model.update({k: v.item() for k, v in pose_errors(out.c2w[0, :nc], gt).items()})
-        if pose_prior is not None:
-            prior = pose_errors(prior_c2w(pose_prior, gt), gt[[0, -1]])
-            baseline.update({k: v.item() for k, v in prior.items()})
+        scores.update({k: v.item() for k, v in pose_errors(out.c2w[0, :nc],
+                                                           batch.c2w[0, :nc]).items()})
     if batch.depth is not None:
-        for side, depth in ((model, out.depth[0]), (baseline, torch.ones_like(out.depth[0]))):
-            abs_rel, tau = depth_metrics(depth, batch.depth[0, :nc])  # (Vc,) each
-            side.update(abs_rel=abs_rel.tolist(), tau=tau.tolist())
-    return {"name": batch.names[0], "bin": bin_label(entry), "frames": batch.frames[0],
-            "model": model, "baseline": baseline}
+        abs_rel, tau = depth_metrics(out.depth[0], batch.depth[0, :nc])  # (Vc,) each
+        scores.update(abs_rel=abs_rel.tolist(), tau=tau.tolist(),
+                      depth_corr=depth_correlation(out.depth[0], batch.depth[0, :nc]))
+    return scores
+
+
+def baseline_scores(entry, batch, lpips, pose_prior):
+    """The baselines' numbers on one scene: copy the nearest context image, the pose prior, a
+    constant depth."""
+    nc, images, scores = batch.n_context, batch.images[0], {}
+    if images.shape[0] > nc:
+        nearest = images[nearest_context(entry["context"], entry["target"])]  # (Vt, 3, H, W)
+        scores = nvs_scores(nearest, images[nc:], lpips)
+    if batch.c2w is not None and pose_prior is not None:
+        gt = batch.c2w[0, :nc]  # (Vc, 4, 4)
+        prior = pose_errors(prior_c2w(pose_prior, gt), gt[[0, -1]])
+        scores.update({k: v.item() for k, v in prior.items()})
+    if batch.depth is not None:
+        gt = batch.depth[0, :nc]
+        abs_rel, tau = depth_metrics(torch.ones_like(gt), gt)
+        scores.update(abs_rel=abs_rel.tolist(), tau=tau.tolist())
+    return scores
 
 
 def summarize_side(records):
@@ -878,32 +752,47 @@ def summarize_side(records):
     summary.update({f"auc@{t}": a for t, a in zip((5, 10, 20), aucs)})
     for k in ("rot", "trans"):
         summary[f"{k}_err_median"] = float(np.median(errors[k])) if errors[k] else None
+    corr = [r["depth_corr"] for r in records if r.get("depth_corr") is not None]
+    summary["depth_corr"] = float(np.median(corr)) if corr else None
     return summary
 
 
 def summarize(records):
-    """{"n_scenes", "model", "baseline"} over per-scene records of scene_scores."""
-    return {"n_scenes": len(records), "model": summarize_side([r["model"] for r in records]),
+    """{"n_scenes", "network", "measures": {name: ...}, "baseline"} over scene records."""
+    names = records[0]["measures"] if records else {}
+    return {"n_scenes": len(records),
+            "network": summarize_side([r["network"] for r in records]),
+            "measures": {m: summarize_side([r["measures"][m] for r in records]) for m in names},
             "baseline": summarize_side([r["baseline"] for r in records])}
+
+
+def bundle_adjustment_measure(model, config):
+    """A measure for evaluate: the network's output with its cameras refined by
+    beyond_paper.bundle_adjust (test-time, no ground truth), config a BundleAdjustConfig."""
+    near, far = model.config.near, model.config.far
+    return lambda out, batch: beyond_paper.bundle_adjusted(out, batch.images, batch.n_context,
+                                                           near, far, config)
 
 
 @torch.no_grad()
 def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, pose_prior=None,
-             batch_size=8, out_dir=None, n_figures=0, gif_frames=36, progress=False):
-    """Run the protocol of DESIGN.md sec. 7 over an evaluation index.
+             batch_size=8, out_dir=None, n_figures=0, gif_frames=36, progress=False,
+             measures=None):
+    """The protocol of the module docstring over an evaluation index: the network alone, each
+    explicit measure, and the baselines, on the same scenes.
 
     dataset: a data.py source (index keys are its scene names); lpips: an LPIPS module or None
     (reported as unavailable, never estimated); pose_prior: the prior's translation direction
-    (3,) from pose_prior_from_dataset, or None (no pose baseline). With out_dir, the first
-    n_figures scenes get pictures and the first also the exports (save_scene_outputs).
-    progress: print one line per batch with the scenes done and the time left.
-    Returns {"n_scenes", "model": {metric: value}, "baseline": {...}, "baseline_names",
-    "bins": {label: {"n_scenes", "model", "baseline"}} (when the index has several bins),
-    "notes", "scenes": per-scene records}. A metric the data cannot give is None.
-    The model's train/eval mode is restored afterwards.
+    (3,) from pose_prior_from_dataset, or None (no pose baseline); measures: {name: f(out,
+    batch) -> NAS3ROutput}, test-time tools applied to the network's output (e.g.
+    bundle_adjustment_measure). With out_dir, the first n_figures scenes get pictures of the
+    network alone and the first also the exports (save_scene_outputs). progress: one line per
+    batch with the scenes done and the time left. Returns {"n_scenes", "network", "measures",
+    "baseline", "baseline_names", "bins" (when the index has several), "notes", "scenes"}; a
+    metric the data cannot give is None. The model's train/eval mode is restored afterwards.
     """
     device = device or next(model.parameters()).device
-    todo = index_entries(dataset, index, max_scenes)
+    todo, measures = index_entries(dataset, index, max_scenes), measures or {}
     if not todo:
         raise ValueError("index: none of its (non-null) scenes is in the dataset")
     was_training, records, start = model.training, [], time.time()
@@ -912,47 +801,49 @@ def evaluate(model, dataset, index, device=None, lpips=None, max_scenes=None, po
         for entries, batch in index_batches(dataset, todo, batch_size):
             batch = batch.to(device)
             out, rendered = run_model(model, batch.images, batch.n_context, batch.K)
+            refined = {}
+            for name, measure in measures.items():
+                o = measure(out, batch)
+                refined[name] = (o, render_or_none(o, batch.n_context, batch.images.shape[-2:]))
             for b, entry in enumerate(entries):
-                item = [batch_item(x, b) if x is not None else None for x in (batch, out, rendered)]
-                records.append(scene_scores(entry, *item, lpips, pose_prior))
+                one = lambda *xs: [batch_item(x, b) if x is not None else None for x in xs]
+                item = one(batch, out, rendered)
+                records.append({"name": batch.names[b], "bin": bin_label(entry),
+                                "frames": batch.frames[b], "network": side_scores(*item, lpips),
+                                "measures": {m: side_scores(item[0], *one(*r), lpips)
+                                             for m, r in refined.items()},
+                                "baseline": baseline_scores(entry, item[0], lpips, pose_prior)})
                 if out_dir is not None and len(records) <= n_figures:
                     save_scene_outputs(out_dir, *item, exports=len(records) == 1,
                                        gif_frames=gif_frames)
             if progress:
                 elapsed = time.time() - start
                 left = elapsed / len(records) * (len(todo) - len(records))
-                print(f"eval {len(records):6d}/{len(todo)} scenes | {elapsed:7.1f} s | "
-                      f"{left:7.1f} s left")
+                print(f"eval {len(records):6d}/{len(todo)} scenes | {elapsed:6.1f} s | "
+                      f"eta {left:6.1f} s", flush=True)
     finally:
         model.train(was_training)
     metrics = {**summarize(records), "baseline_names": BASELINES}
     bins = sorted({r["bin"] for r in records}, key=_bin_key)
     if len(bins) > 1:
         metrics["bins"] = {b: summarize([r for r in records if r["bin"] == b]) for b in bins}
-    metrics["notes"] = ["targets rendered with their predicted cameras, no test-time alignment",
-                        "pose: last context view relative to the first",
-                        "depth: each map median-scaled to the ground truth"]
-    if lpips is None:
-        metrics["notes"].append("LPIPS unavailable: no pretrained VGG16 / LPIPS weights")
-    config = getattr(model, "config", None)
-    steps = getattr(config, "pose_refine_steps", 0)
-    if steps:
-        starts = getattr(config, "pose_refine_starts", 0)
-        grid = getattr(config, "pose_refine_grid", 0)
-        froms = ([f"{starts} directions"] if starts else []) + (
-            [f"the {grid} best planar motions of {nas3r.GRID_SIZE}"] if grid else [])
-        restarts = f", restarted from {' and '.join(froms)}" if froms else ""
-        judged = (", the result judged at full resolution in colour, semi-globally aggregated"
-                  if getattr(config, "pose_refine_judge", False) else "")
-        metrics["notes"].append(f"cameras refined by {steps} steps of photometric bundle "
-                                f"adjustment in the model{restarts}{judged} (pose_refine_steps; "
-                                f"no ground truth)")
-    if getattr(config, "depth_stereo", False):
-        metrics["notes"].append("depth: two-view stereo of the context views with the predicted "
-                                "cameras where the views agree, the network's depth elsewhere "
-                                "(depth_stereo; no ground truth)")
+    metrics["notes"] = evaluation_notes(measures, lpips)
     metrics["scenes"] = records
     return metrics
+
+
+def evaluation_notes(measures, lpips):
+    """What a reader of an evaluation's table needs to know, one sentence each."""
+    notes = ["network: the model alone, targets rendered with its predicted cameras, no "
+             "test-time alignment",
+             "pose: last context view relative to the first",
+             "depth: each map median-scaled to the ground truth; depth corr: median over scenes "
+             "of the per-scene correlation with the true depth"]
+    notes += [f"{m}: a test-time tool beyond the paper, applied to the network's output (no "
+              f"ground truth); not the network" for m in measures]
+    if lpips is None:
+        notes.append("LPIPS unavailable: no pretrained VGG16 / LPIPS weights")
+    return notes
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -972,7 +863,7 @@ def save_scene_outputs(out_dir, batch, out, rendered, exports=False, gif_frames=
     image_size = tuple(images.shape[-2:])
     if rendered is not None:
         pred = rendered.color[0].permute(0, 3, 1, 2).clamp(0, 1)  # (Vt, 3, H, W)
-        iio.imwrite(folder / "strip.png", error_strip(pred, images[nc:]))
+        save_error_strip(folder / "strip.png", pred, images[nc:], batch.names[0])
     gt_depth = batch.depth[0, :nc] if batch.depth is not None else None
     depth_figure(out.depth[0], gt_depth, images[:nc], folder / "depth.png")
     gt_c2w = batch.c2w[0] if batch.c2w is not None else None
@@ -993,41 +884,47 @@ TABLE_ROWS = (  # metric key, label, number format, baseline group
     ("trans_err_median", "median transl. error (deg)", "{:.2f}", "pose"),
     ("abs_rel", "depth abs-rel", "{:.3f}", "depth"),
     ("tau", "depth tau<1.25 (%)", "{:.1f}", "depth"),
+    ("depth_corr", "depth correlation (median)", "{:.2f}", "depth"),
 )
 
 
 def format_table(summary, title="all scenes"):
-    """A fixed-width table metric | model | baseline | which baseline, from a summarize() dict.
-    Rows the data cannot fill (no depth, no cameras) are left out; LPIPS shows n/a when its
-    weights are absent."""
+    """A fixed-width table metric | network | each measure | baseline | which baseline, from a
+    summarize() dict. Rows the data cannot fill are left out; LPIPS shows n/a without weights."""
     cell = lambda fmt, v: fmt.format(v) if v is not None else "n/a"  # noqa: E731
+    columns = [("network", summary["network"])] + list(summary["measures"].items())
     lines = [f"{title} ({summary['n_scenes']} scenes)",
-             f"{'metric':<28}{'model':>9}{'baseline':>10}  baseline"]
+             f"{'metric':<28}" + "".join(f"{n[:19]:>20}" for n, _ in columns)
+             + f"{'baseline':>10}  baseline"]
     for key, label, fmt, group in TABLE_ROWS:
-        m, b = summary["model"][key], summary["baseline"][key]
-        if m is None and key != "lpips":
+        if summary["network"][key] is None and key != "lpips":
             continue
-        lines.append(f"{label:<28}{cell(fmt, m):>9}{cell(fmt, b):>10}  {BASELINES[group]}")
+        cells = "".join(f"{cell(fmt, side[key]):>20}" for _, side in columns)
+        base = "-" if key == "depth_corr" else cell(fmt, summary["baseline"][key])
+        lines.append(f"{label:<28}{cells}{base:>10}  {BASELINES[group]}")
     return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- command line
 
 
-def load_checkpoint(path, device, **changes):
-    """Rebuild the model of a train.py checkpoint: NAS3R(NAS3RConfig(**ckpt["model_config"])),
-    with `changes` to fields that add no weights (e.g. pose_refine_steps=20, inference-time
-    bundle adjustment). Returns (model in eval mode on `device`, the checkpoint dict)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--ckpt: no checkpoint file at {path}")
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    missing = [k for k in ("model", "model_config") if k not in ckpt]
-    if missing:
-        raise ValueError(f"--ckpt {path}: expected a train.py checkpoint, missing keys {missing}")
-    model = nas3r.NAS3R(nas3r.NAS3RConfig(**{**ckpt["model_config"], **changes})).to(device)
-    model.load_state_dict(ckpt["model"])  # strict: a change that adds weights is refused here
-    return model.eval(), ckpt
+def load_checkpoint(path, device):
+    """Rebuild the model of a train.py checkpoint: nas3r.NAS3R, or beyond_paper.TinyScaleNAS3R
+    where it was trained with the tiny scale's measures. Returns (model in eval mode on
+    `device`, the checkpoint dict)."""
+    ckpt = train.read_checkpoint(path)
+    try:
+        config = nas3r.NAS3RConfig(**ckpt["model_config"])
+        tiny = beyond_paper.TinyScaleConfig(**ckpt.get("tiny_scale_config", {}))
+    except TypeError as err:
+        raise ValueError(f"--ckpt {path}: written by another version of train.py ({err})") from None
+    model = beyond_paper.build_model(config, tiny)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise ValueError(f"--ckpt {path}: its weights do not fit its configuration "
+                         f"({str(err).splitlines()[0][:160]})") from None
+    return model.to(device).eval(), ckpt
 
 
 @torch.no_grad()
@@ -1037,6 +934,10 @@ def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
     and flythrough.gif into out_dir. Returns the model output."""
     image_size = tuple(image_size or model.config.image_size)
     scene = data.load_image_folder(folder, image_size)
+    sizes = sorted({tuple(iio.improps(f).shape[1::-1]) for f in data.image_files(folder)})
+    sizes = ", ".join(f"{w} x {h}" for w, h in sizes)  # W x H of the files as they are
+    print(f"--images {folder}: {len(scene)} images resized and centre-cropped from {sizes} to "
+          f"{image_size[1]} x {image_size[0]} (the model's input)", flush=True)
     if len(scene) < 2:
         raise ValueError(f"--images {folder}: expected at least 2 images, found {len(scene)}")
     out_dir = Path(out_dir)
@@ -1065,12 +966,12 @@ def procedural_sources(ckpt, image_size, n_scenes=None, split="test"):
             data.ProceduralDataset("train", kind=kind, image_size=image_size))
 
 
-def real_source(path, split, image_size):
+def real_source(path, split, image_size, llff_factor=None):
     """A data.py source over a real data set's split: pixelSplat chunks through their
     index.json (random access), any other format loaded into a SceneList."""
     if any((p / "index.json").is_file() for p in (path / split, path)):
         return data.ChunkDataset(path, split, image_size)
-    return data.SceneList(data.load_scenes(path, split, image_size))
+    return data.SceneList(data.load_scenes(path, split, image_size, factor=llff_factor))
 
 
 def training_source(path, image_size):
@@ -1083,111 +984,146 @@ def training_source(path, image_size):
     return None
 
 
+def add_flag(group, name, **kwargs):
+    """A flag spelt --n-scenes, with --n_scenes accepted too (the style of train.py's flags)."""
+    group.add_argument(name, *([name.replace("-", "_").replace("__", "--", 1)]
+                               if "-" in name[2:] else []), **kwargs)
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description="Evaluate a NAS3R checkpoint (DESIGN.md sec. 7): NVS, "
-                                "pose and depth metrics beside their baselines, pictures and "
-                                "exports; or reconstruct your own photos with --images.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by train.py (RUN/ckpt.pt)")
-    p.add_argument("--out", help="output folder (default: RUN/eval next to the checkpoint)")
-    p.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
-    p.add_argument("--pose-refine-steps", type=int,
-                   help="steps of photometric bundle adjustment of the predicted cameras in the "
-                   "forward pass (nas3r.refine_poses); default: the checkpoint's (0: none)")
-    p.add_argument("--pose-refine-starts", type=int,
-                   help="restart directions of that refinement (0, 6, 14 or 26: "
-                   "nas3r.start_directions); default: the checkpoint's")
-    p.add_argument("--pose-refine-grid", type=int,
-                   help="best planar motions (yaw x heading, nas3r.planar_grid) of each view that "
-                   "also start that refinement (0: none); default: the checkpoint's")
-    p.add_argument("--pose-refine-survivors", type=int,
-                   help="starts each camera group takes through the refinement's fine half "
-                   "(1 + starts + grid: every start); default: the checkpoint's")
-    p.add_argument("--pose-refine-judge", choices=("true", "false"),
-                   help="judge the refinement's candidates at full resolution in colour, "
-                   "semi-globally aggregated (nas3r.judge_terms) instead of by the descent's "
-                   "own score; default: the checkpoint's")
-    p.add_argument("--depth-stereo", choices=("true", "false"),
-                   help="replace the network's context depth by two-view stereo with the "
-                   "predicted cameras where the views agree (nas3r.stereo_depth); default: the "
-                   "checkpoint's")
+    p = train.OneLineParser(description="Evaluate a NAS3R checkpoint: the network alone, any "
+                            "test-time measure asked for, and the baselines, on the same scenes "
+                            "(NVS, pose, depth); pictures and exports; or reconstruct your own "
+                            "photos with --images.")
+    add_flag(p, "--ckpt", required=True, help="checkpoint written by train.py (RUN/ckpt.pt)")
+    add_flag(p, "--out", help="output folder (default: RUN/eval/<what was evaluated>)")
+    add_flag(p, "--overwrite", type=train.parse_bool, default=False,
+             help="write into an output folder that already holds an evaluation")
+    add_flag(p, "--device", help="torch device (default: cuda if available, else cpu)")
+    add_flag(p, "--threads", type=int, default=0, help="CPU threads (0: all cores)")
+    add_flag(p, "--quiet", type=train.parse_bool, default=False,
+             help="print only the progress lines and errors, no tables (train.py's validation)")
+    g = p.add_argument_group("test-time measures (beyond_paper.py; never the network)")
+    add_flag(g, "--bundle-adjust-steps", type=int, default=0,
+             help="also report the network's cameras refined by this many steps of test-time "
+             "photometric bundle adjustment (beyond_paper.bundle_adjust); 0: off")
     g = p.add_argument_group("data")
-    g.add_argument("--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
-                   "instant-ngp, LLFF); default: the checkpoint's training data")
-    g.add_argument("--split", default="test", help="split of a data folder to evaluate; "
-                   "procedural: 'test' (default) or 'val' (train.py's validation scenes)")
-    g.add_argument("--index", help="evaluation index JSON {scene: {context: [..], target: [..]}}; "
-                   "default: built with --gaps and --n-targets (data.make_eval_index)")
-    g.add_argument("--gaps", type=int, nargs="+", default=[5, 10, 15],
-                   help="frame gaps of the default index")
-    g.add_argument("--n-targets", type=int, default=3,
-                   help="target views per scene of the default index")
-    g.add_argument("--n-scenes", type=int, help="procedural test scenes (default: data.py's 30)")
-    g.add_argument("--max-scenes", type=int, help="evaluate at most this many index entries")
-    g.add_argument("--prior-scenes", type=int, default=100,
-                   help="training scenes for the pose prior")
-    g.add_argument("--batch-size", type=int, default=8, help="scenes per forward pass")
+    add_flag(g, "--data", help="'procedural' or a data folder (pixelSplat chunks, Blender, "
+             "instant-ngp, LLFF); default: the checkpoint's training data")
+    add_flag(g, "--split", default="test", help="split of a data folder to evaluate; "
+             "procedural: 'test' (default) or 'val' (train.py's validation scenes)")
+    add_flag(g, "--index", help="evaluation index JSON {scene: {context: [..], target: [..]}}; "
+             "default: built with --gaps and --n-targets (data.make_eval_index)")
+    add_flag(g, "--gaps", type=int, nargs="+", default=[5, 10, 15],
+             help="frame gaps of the default index")
+    add_flag(g, "--llff-factor", type=int, help="LLFF: read images_N/ for this N (default: "
+             "images/, else the smallest images_N/ that covers the model's input)")
+    add_flag(g, "--n-targets", type=int, default=3, help="target views per scene of the default "
+             "index")
+    add_flag(g, "--n-scenes", type=int, help="procedural test scenes (default: data.py's 30)")
+    add_flag(g, "--max-scenes", type=int, help="evaluate at most this many index entries")
+    add_flag(g, "--prior-scenes", type=int, default=100, help="training scenes for the pose prior")
+    add_flag(g, "--batch-size", type=int, default=8, help="scenes per forward pass")
     g = p.add_argument_group("outputs")
-    g.add_argument("--images", help="a folder of your own photos (>= 2): reconstruct, no metrics")
-    g.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"),
-                   help="input size (default: the model's config.image_size)")
-    g.add_argument("--n-figures", type=int, default=4, help="scenes that get pictures")
-    g.add_argument("--gif-frames", type=int, default=36, help="frames of the fly-through GIF")
-    g.add_argument("--lpips-vgg",
-                   help="torchvision VGG16 weights, or a folder with both LPIPS files")
-    g.add_argument("--lpips-lin",
-                   help="LPIPS v0.1 lin layers (the lpips package's weights/v0.1/vgg.pth)")
-    return p.parse_args(argv)
+    add_flag(g, "--images", help="a folder of your own photos (>= 2): reconstruct, no metrics")
+    add_flag(g, "--image-size", type=int, nargs=2, metavar=("H", "W"),
+             help="input size (default: the model's config.image_size)")
+    add_flag(g, "--n-figures", type=int, default=4, help="scenes that get pictures")
+    add_flag(g, "--gif-frames", type=int, default=36, help="frames of the fly-through GIF")
+    add_flag(g, "--lpips-vgg", help="torchvision VGG16 weights, or a folder with both LPIPS files")
+    add_flag(g, "--lpips-lin", help="LPIPS v0.1 lin layers (the lpips package's "
+             "weights/v0.1/vgg.pth)")
+    args = p.parse_args(argv)
+    for name in ("bundle_adjust_steps", "n_targets", "n_scenes", "max_scenes", "prior_scenes",
+                 "batch_size", "n_figures", "gif_frames", "threads"):
+        value, least = getattr(args, name), 0 if name in ("bundle_adjust_steps", "n_figures",
+                                                          "threads") else 1
+        if value is not None and value < least:
+            p.error(f"--{name.replace('_', '-')}: expected >= {least}, got {value}")
+    if any(g < 1 for g in args.gaps):
+        p.error(f"--gaps: expected frame gaps >= 1, got {args.gaps}")
+    return args
+
+
+def output_folder(args, ckpt_path, data_arg):
+    """Where this evaluation writes: --out, or RUN/eval/<what was evaluated>[-ba<steps>]."""
+    if args.out:
+        return Path(args.out)
+    what = (f"images-{Path(args.images).name}" if args.images
+            else f"{Path(data_arg).name}-{args.split}" if data_arg != "procedural"
+            else f"procedural-{args.split}")
+    if args.bundle_adjust_steps:
+        what += f"-ba{args.bundle_adjust_steps}"
+    return Path(ckpt_path).parent / "eval" / _file_name(what)
 
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    names = ("pose_refine_steps", "pose_refine_starts", "pose_refine_grid",
-             "pose_refine_survivors")
-    changes = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
-    for name in ("pose_refine_judge", "depth_stereo"):  # true / false switches
-        if getattr(args, name) is not None:
-            changes[name] = getattr(args, name) == "true"
-    model, ckpt = load_checkpoint(args.ckpt, device, **changes)
-    out_dir = Path(args.out) if args.out else Path(args.ckpt).parent / "eval"
+    model, ckpt = load_checkpoint(args.ckpt, device)
+    data_arg = args.data or (ckpt.get("train_config") or {}).get("data", "procedural")
+    out_dir = output_folder(args, args.ckpt, data_arg)
+    earlier = out_dir / ("gaussians.ply" if args.images else "metrics.json")
+    if earlier.exists():
+        if not args.overwrite:
+            raise FileExistsError(f"--out {out_dir}: holds an earlier evaluation; pass "
+                                  f"--overwrite true or another --out")
     image_size = tuple(args.image_size or model.config.image_size)
     if args.images:
         reconstruct_images(model, args.images, out_dir, image_size, args.gif_frames)
-        print(f"wrote gaussians.ply, transforms.json, cameras.png, depth.png, flythrough.gif "
-              f"to {out_dir}")
+        say(f"wrote gaussians.ply, transforms.json, cameras.png, depth.png, flythrough.gif to "
+            f"{out_dir}")
         return
-    notes = []
-    data_arg = args.data or (ckpt.get("train_config") or {}).get("data", "procedural")
-    if data_arg == "procedural":
-        source, train = procedural_sources(ckpt, image_size, args.n_scenes, args.split)
-    else:
-        path = Path(data_arg)
-        if not path.exists():
-            raise FileNotFoundError(f"--data: no such folder: {path}")
-        source, train = real_source(path, args.split, image_size), training_source(path, image_size)
-        if train is None:
-            train = source
-            notes.append("pose prior from the evaluation scenes themselves (no training split)")
-    index = (data.load_index(args.index) if args.index
-             else data.make_eval_index(source, tuple(args.gaps), args.n_targets))
-    prior = pose_prior_from_dataset(train, index, args.prior_scenes)
-    lpips = LPIPS.load(args.lpips_vgg, args.lpips_lin)
+    source, prior, index, notes = evaluation_data(args, ckpt, data_arg, image_size)
+    lpips = train.LPIPS.load(args.lpips_vgg, args.lpips_lin)
     if lpips is None:
-        print(find_lpips_weights(args.lpips_vgg, args.lpips_lin)[2])
+        say(train.find_lpips_weights(args.lpips_vgg, args.lpips_lin)[2])
+    measures = {}
+    if args.bundle_adjust_steps:
+        config = beyond_paper.BundleAdjustConfig(steps=args.bundle_adjust_steps)
+        measures["bundle adjustment"] = bundle_adjustment_measure(model, config)
     metrics = evaluate(model, source, index, device, lpips and lpips.to(device), args.max_scenes,
                        prior, args.batch_size, out_dir, args.n_figures, args.gif_frames,
-                       progress=True)
+                       progress=True, measures=measures)
     metrics["notes"] += notes
     metrics["pose_prior_direction"] = prior.tolist()
     out_dir.mkdir(parents=True, exist_ok=True)
-    print(format_table(metrics))
+    say(format_table(metrics))
     for label, summary in metrics.get("bins", {}).items():
-        print("\n" + format_table(summary, label))
-    print("\n" + "\n".join(f"note: {n}" for n in metrics["notes"]))
+        say("\n" + format_table(summary, label))
+    say("\n" + "\n".join(f"note: {n}" for n in metrics["notes"]))
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    n_pictures = min(args.n_figures, metrics["n_scenes"])
-    print(f"wrote {out_dir / 'metrics.json'} and pictures of {n_pictures} scenes to {out_dir}")
+    say(f"wrote {out_dir / 'metrics.json'} and pictures of "
+        f"{min(args.n_figures, metrics['n_scenes'])} scenes to {out_dir}")
+
+
+def evaluation_data(args, ckpt, data_arg, image_size):
+    """(source, pose prior direction, index, notes) for a procedural or real evaluation."""
+    notes = []
+    if data_arg == "procedural":
+        source, train_set = procedural_sources(ckpt, image_size, args.n_scenes, args.split)
+    else:
+        path = Path(data_arg)
+        if not path.exists():
+            raise FileNotFoundError(f"--data {path}: no such folder")
+        source = real_source(path, args.split, image_size, args.llff_factor)
+        train_set = training_source(path, image_size)
+        notes.append(f"images resized and centre-cropped to {image_size[1]} x {image_size[0]}, "
+                     f"K with them (data.resize_crop)")
+        if (path / "poses_bounds.npy").is_file():
+            folder = data.llff_folder(path, args.llff_factor, image_size,
+                                      *np.load(path / "poses_bounds.npy")[0, [4, 9]])
+            notes.append(f"LLFF images from {folder.name}/")
+        if train_set is None:
+            train_set = source
+            notes.append("pose prior from the evaluation scenes themselves (no training split)")
+    index = (data.load_index(args.index) if args.index
+             else data.make_eval_index(source, tuple(args.gaps), args.n_targets))
+    return source, pose_prior_from_dataset(train_set, index, args.prior_scenes), index, notes
 
 
 if __name__ == "__main__":
-    main()
+    train.cli(main, sys.argv[1:])

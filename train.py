@@ -1,39 +1,44 @@
 """train.py: NAS3R's self-supervised training, from a CPU demo to the paper's full scale.
 
-    python train.py                                  # tiny preset: procedural rooms, 64^2, CPU
-    python train.py --preset tiny --max_steps 2000 --lr 3e-4
-    torchrun --nproc_per_node 8 train.py --preset re10k --data /data/re10k
+    python train.py                                  # tiny run: procedural rooms, 64^2, CPU
+    python train.py --max-steps 2000 --lr 3e-4       # any field below is a flag
+    torchrun --nproc_per_node 8 train.py --preset re10k --data data/re10k
 
-One step (NAS3R Sec. 3, DESIGN.md sec. 5):
+One step, the paper's method (Sec. 3, Fig. 2):
   1. a batch of scenes, each with n_context context views and n_target target views, the frame
      gap between the outer context views drawn from a curriculum that widens with the step;
-  2. the model sees all views, predicts every view's camera and the context views' depth and
-     Gaussians (targets never influence the context outputs: masked attention);
-  3. the context Gaussians are rendered into the targets with the targets' *predicted* cameras;
-  4. loss = MSE + gamma LPIPS against the real target images: the only signal. No pose, depth
-     or intrinsics ground truth is used; they are read only by validation (procedural runs:
-     the "val" scenes, never the test scenes of eval.py). Optional terms, off by default (the
-     README has their measures): an SSIM stand-in for LPIPS; the MSE at coarser scales too
-     (multiscale_mse); each context view rendered alone into the targets (per_context_loss) or
-     into the other context views (cross_context_loss); the plane sweep's matching score of
-     the context cameras (match_loss); edge-aware depth smoothness (smoothness_loss); and
-     self-distillation of the camera head towards its own cameras refined by photometric
-     bundle adjustment (distill_loss, distill_render);
-  5. AdamW step with the step guards of the authors' code: skip a step whose gradients are
-     non-finite or have an element above grad_skip, else clip the gradient norm to grad_clip.
+  2. the model sees all views and predicts every view's camera and the context views' depth and
+     Gaussians (nas3r.py; the targets never reach the context outputs: masked attention);
+  3. the context Gaussians are rendered into the targets with the targets' *predicted* cameras
+     (render_targets, Eq. 3);
+  4. loss = MSE + gamma LPIPS against the real target images (photometric_loss, Eq. 4-5): the
+     only signal. No pose, depth or intrinsics ground truth is used; validation reads them;
+  5. AdamW with the step guards of the authors' code: skip a step whose gradients are non-finite
+     or have an element above grad_skip, else clip the gradient norm to grad_clip.
+With --supervised true the step also adds the paper's supervised fine-tuning terms on data with
+ground truth (supervised_loss: scale-normalised point maps, 0.1 geodesic rotation, 0.01
+translation), from scratch or from a self-supervised checkpoint (--init RUN/ckpt.pt).
 
-Configuration is the TrainConfig dataclass below; every field (and every NAS3RConfig field of
-the model) is a command-line flag. Presets sit side by side in PRESETS. Checkpoints are written
-atomically to out_dir/ckpt.pt and --resume continues exactly where the run stopped.
+Every field of TrainConfig, NAS3RConfig and beyond_paper.TinyScaleConfig is a flag (--max-steps
+or --max_steps), with its comment as help (python train.py --help). The tiny run switches on
+beyond_paper.py's measures for the tiny scale and says so at start; the paper's presets do not.
+Checkpoints are written atomically to out_dir/ckpt.pt, and --resume true continues exactly.
+Validation runs eval.py on the latest checkpoint in a process of its own (train.py does not import
+the evaluation module), on procedural "val" scenes, never on the test scenes eval.py reports.
+LPIPS (Zhang et al. 2018) lives here, since the loss needs it; eval.py imports it from here.
 Shapes and camera conventions are those of render.py's docstring.
 """
 import argparse
 import dataclasses
 import gc
+import importlib.util
+import inspect
 import json
 import math
 import os
 import random
+import re
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, fields
@@ -41,10 +46,11 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+import torch.nn as nn
 import torch.nn.functional as F
 
+import beyond_paper
 import data
-import eval as evaluation
 import nas3r
 import render
 
@@ -53,7 +59,7 @@ import render
 
 @dataclass
 class TrainConfig:
-    """One training run. The defaults are the tiny preset (procedural rooms on a 2-core CPU)."""
+    """One training run. The defaults are the tiny run (procedural rooms on a 2-core CPU)."""
     model: str = "tiny"              # NAS3R preset (nas3r.PRESETS); its fields are flags too
     # data
     data: str = "procedural"         # "procedural", or a pixelSplat chunk root (train/, test/)
@@ -65,8 +71,7 @@ class TrainConfig:
     flip_prob: float = 0.5           # chance of a horizontal mirror per scene
     # optimisation (AdamW and schedule of the authors' code)
     batch_size: int = 4              # scenes per step, per process
-    max_steps: int = 1000            # optimiser steps; also the end of the cosine schedule (tiny:
-    #                                  pose and depth were best early in 4,000; README)
+    max_steps: int = 1000            # optimiser steps; also the end of the cosine schedule
     stop_step: int = 0               # stop early at this step (checkpointed; schedule unchanged)
     max_minutes: float = 30.0        # stop (checkpointed) after this wall time; 0: no limit
     lr: float = 3e-4                 # peak learning rate (paper: 1e-4, MASt3R variant 5e-5)
@@ -79,30 +84,18 @@ class TrainConfig:
     grad_clip: float = 0.5           # clip the global gradient norm to this
     grad_skip: float = 20.0          # skip the step if any gradient element exceeds this
     # loss
-    lpips_weight: float = 0.05       # gamma of MSE + gamma LPIPS (paper 0.05); 0 when no weights
-    lpips_dir: str = ""              # folder with VGG16 + LPIPS weights ("" : torch hub cache)
-    ssim_weight: float = 0.0         # weight of (1 - SSIM), a stand-in where LPIPS is absent
-    loss_scales: int = 1             # > 1: add the MSE of render and target average-pooled by
-    #                                  2, 4, ... (this many scales in all; multiscale_mse); 1:
-    #                                  full resolution only (the paper)
-    per_context_weight: float = 0.0  # weight of each context view rendered alone into the
-    #                                  targets (per_context_loss); 0: the paper's joint render only
-    match_weight: float = 0.0        # weight of the context views' plane-sweep matching term
-    #                                  (match_loss; needs depth_sweep); 0: off (the paper)
-    cross_context_weight: float = 0.0  # weight of the context views rendered into each other
-    #                                  (cross_context_loss); 0: off (the paper)
-    smooth_weight: float = 0.0       # weight of the edge-aware smoothness of the context views'
-    #                                  inverse depth (smoothness_loss, Monodepth2: 1e-3); 0: off
-    distill_steps: int = 0           # > 0: refine the head's cameras by this many steps of
-    #                                  nas3r.refine_poses (no gradient) every step and pull the
-    #                                  head towards them (distill_loss); 0: off (the paper)
-    distill_weight: float = 1.0      # weight of distill_loss (with distill_steps)
-    distill_render: bool = False     # with distill_steps: render the targets and lift the
-    #                                  context depth with the refined cameras instead of the
-    #                                  head's (its poses then learn from distill_loss alone)
+    lpips_weight: float = 0.05       # gamma of MSE + gamma LPIPS (paper 0.05); 0 without weights
+    lpips_vgg: str = ""              # torchvision VGG16 weights, or a folder with both LPIPS files
+    lpips_lin: str = ""              # LPIPS v0.1 lin layers (the lpips package's vgg.pth)
+    supervised: bool = False         # fine-tuning with ground truth (the paper's BlendedMVS
+    #                                  table): add the point-map and pose terms of supervised_loss
+    init: str = ""                   # start from this checkpoint's weights (e.g. a self-supervised
+    #                                  run); optimiser and schedule start afresh
+    oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
+    #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
     seed: int = 0                    # model init and data stream
-    out_dir: str = "runs/tiny"       # checkpoint, curves, strips
+    out_dir: str = "runs/tiny"       # checkpoint, history, curves, strip
     resume: bool = False             # continue from out_dir/ckpt.pt
     log_every: int = 100             # steps between log lines
     val_every: int = 500             # steps between validations on held-out scenes; 0: never
@@ -111,31 +104,79 @@ class TrainConfig:
     device: str = "auto"             # "auto" (cuda, mps, cpu) or a torch device string
     threads: int = 0                 # CPU threads per process; 0: cores / processes
 
+    def __post_init__(self):
+        positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
+                    "val_scenes", "lr")
+        at_least_zero = ("ramp_steps", "stop_step", "max_minutes", "warmup_steps", "val_every",
+                         "lpips_weight", "weight_decay", "threads")
+        checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
+        checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
+        checks += [("n_context", self.n_context >= 1, ">= 1"),
+                   ("flip_prob", 0 <= self.flip_prob <= 1, "in [0, 1]"),
+                   ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
+                   ("warmup_start", 0 < self.warmup_start <= 1, "in (0, 1]"),
+                   ("beta1", 0 <= self.beta1 < 1, "in [0, 1)"),
+                   ("beta2", 0 <= self.beta2 < 1, "in [0, 1)"),
+                   ("grad_clip", self.grad_clip > 0, "> 0"),
+                   ("grad_skip", self.grad_skip > 0, "> 0"),
+                   ("scene_kind", self.scene_kind in ("room", "turntable", "mixed"),
+                    "one of room, turntable, mixed")]
+        for name, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"--{name.replace('_', '-')}: expected {expected}, "
+                                 f"got {getattr(self, name)!r}")
 
-# The paper's full-scale runs beside the CPU demo: (TrainConfig, NAS3RConfig overrides).
-def _paper_run(name, **fields):
+
+# The paper's full-scale runs beside the CPU demo: (TrainConfig, NAS3RConfig overrides,
+# beyond_paper.TinyScaleConfig). Only the tiny run uses measures beyond the paper.
+def paper_run(name, **changes):
     """A full-scale run with the authors' schedule: paper curriculum, 2000 warm-up steps."""
     base = dict(model="vggt", data="data/re10k", curriculum="paper", batch_size=10,
                 max_steps=400_000, max_minutes=0.0, lr=1e-4, warmup_steps=2000, log_every=100,
                 val_every=10_000, ckpt_every=5000, out_dir=f"runs/{name}")
-    return TrainConfig(**{**base, **fields})
+    return TrainConfig(**{**base, **changes})
 
 
 GPU = {"grad_checkpoint": True, "bf16": True}
+PAPER = beyond_paper.TinyScaleConfig()  # none of the tiny scale's measures
+TINY_MEASURES = beyond_paper.TinyScaleConfig(correlation_radius=8, correlation_symmetric=True,
+                                             context_baseline=0.5)
 PRESETS = {
-    "tiny": (TrainConfig(), {}),
-    "re10k": (_paper_run("re10k"), GPU),
-    "re10k_mast3r": (_paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
-                                batch_size=16, max_steps=300_000, lr=5e-5), GPU),
-    "dl3dv": (_paper_run("dl3dv", data="data/dl3dv"), GPU),
-    "re10k_10view": (_paper_run("re10k_10view", n_context=10, batch_size=2), GPU),
-    "re10k_intrinsics": (_paper_run("re10k_intrinsics"), {**GPU, "known_intrinsics": True}),
+    "tiny": (TrainConfig(), {}, TINY_MEASURES),
+    "re10k": (paper_run("re10k"), GPU, PAPER),
+    "re10k_mast3r": (paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
+                               batch_size=16, max_steps=300_000, lr=5e-5), GPU, PAPER),
+    "dl3dv": (paper_run("dl3dv", data="data/dl3dv"), GPU, PAPER),
+    "re10k_10view": (paper_run("re10k_10view", n_context=10, batch_size=2), GPU, PAPER),
+    "re10k_intrinsics": (paper_run("re10k_intrinsics"), {**GPU, "known_intrinsics": True}, PAPER),
 }
 
 
 # ----------------------------------------------------------------------------- command line
 
-def _parse_bool(text):
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line on stderr (no usage block), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def field_help(cls):
+    """{field: its comment in the dataclass source, continuation lines joined}: the flags' help."""
+    help_, name = {}, None
+    for line in inspect.getsource(cls).splitlines():
+        field = re.match(r"\s+(\w+): [^=]+=[^#]*#\s?(.*)", line)
+        more = re.match(r"\s+#\s+(.*)", line)
+        if field:
+            name, help_[field[1]] = field[1], field[2].strip()
+        elif more and name:
+            help_[name] += " " + more[1].strip()
+        else:
+            name = None
+    return help_
+
+
+def parse_bool(text):
     if text.lower() in ("1", "true", "yes", "on"):
         return True
     if text.lower() in ("0", "false", "no", "off"):
@@ -143,79 +184,362 @@ def _parse_bool(text):
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
-def _parser_for(default, optional=False):
-    """A string -> value parser with the type of a dataclass field's default; optional (an
-    Optional[float] field of NAS3RConfig) also takes "none"."""
+def value_parser(default, optional=False):
+    """A string -> value parser with the type of a field's default; an Optional field also takes
+    "none"."""
     if optional or default is None:
         return lambda text: None if text.lower() == "none" else float(text)
     if isinstance(default, bool):
-        return _parse_bool
+        return parse_bool
     if isinstance(default, tuple):
         kind = type(default[0]) if default else int
         return lambda text: tuple(kind(x) for x in text.split(","))
     return type(default)
 
 
-def _add_fields(group, config):
+def add_fields(parser, config, title):
+    """One flag per field of the dataclass instance `config`, spelt --max-steps (--max_steps also
+    accepted), with the field's comment and default as help, in an argument group `title`."""
+    group, help_ = parser.add_argument_group(title), field_help(type(config))
     for f in fields(config):
         default = getattr(config, f.name)
-        optional = "Optional" in str(f.type)
-        group.add_argument(f"--{f.name}", type=_parser_for(default, optional),
-                           default=argparse.SUPPRESS,  # absent unless given: "none" can be given
+        spellings = [f"--{f.name.replace('_', '-')}"] + (
+            [f"--{f.name}"] if "_" in f.name else [])
+        group.add_argument(*spellings, dest=f.name, default=argparse.SUPPRESS,
+                           type=value_parser(default, "Optional" in str(f.type)),
                            metavar=type(default).__name__.upper(),
-                           help=f"(default {default!r})")
+                           help=f"{help_.get(f.name, '')} (default {default!r})")
 
 
 def parse_args(argv=None):
-    """-> (TrainConfig, NAS3RConfig). Flags: --preset, then any field of either dataclass."""
-    names = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(nas3r.NAS3RConfig)}
-    assert not names, f"TrainConfig and NAS3RConfig share field names {names}"
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
-    _add_fields(parser.add_argument_group("training (TrainConfig)"), TrainConfig())
-    _add_fields(parser.add_argument_group("model (NAS3RConfig)"), nas3r.NAS3RConfig())
-    args = vars(parser.parse_args(argv))
-    train_cfg, model_overrides = PRESETS[args.pop("preset")]
-    given = args  # only the flags on the command line
-    train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in given.items()
-                                                  if hasattr(train_cfg, k)})
-    if train_cfg.model not in nas3r.PRESETS:
-        parser.error(f"--model: expected one of {sorted(nas3r.PRESETS)}, got {train_cfg.model!r}")
-    overrides = {**model_overrides, **{k: v for k, v in given.items()
-                                       if not hasattr(train_cfg, k)}}
+    """-> (TrainConfig, NAS3RConfig, TinyScaleConfig). Flags: --preset, then any field."""
+    parser = OneLineParser(description=__doc__.split("\n")[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
+                        help="a run of PRESETS, whose fields the other flags change")
+    add_fields(parser, TrainConfig(), "training (TrainConfig)")
+    add_fields(parser, nas3r.NAS3RConfig(), "model (nas3r.NAS3RConfig)")
+    add_fields(parser, beyond_paper.TinyScaleConfig(),
+               "beyond the paper (beyond_paper.TinyScaleConfig; the tiny run's measures)")
+    given = vars(parser.parse_args(argv))  # only the flags on the command line, and --preset
+    train_cfg, model_overrides, tiny = PRESETS[given.pop("preset")]
+    pick = lambda cls: {k: given.pop(k) for k in list(given) if k in  # noqa: E731
+                        {f.name for f in fields(cls)}}
     try:
-        model_cfg = dataclasses.replace(nas3r.PRESETS[train_cfg.model], **overrides)
+        train_cfg = dataclasses.replace(train_cfg, **pick(TrainConfig))
+        tiny_given = pick(beyond_paper.TinyScaleConfig)
+        if tiny_given.get("correlation_radius") == 0:  # no cost volume: nothing to symmetrise
+            tiny_given.setdefault("correlation_symmetric", False)
+        tiny = dataclasses.replace(tiny, **tiny_given)
+        if train_cfg.model not in nas3r.PRESETS:
+            raise ValueError(f"--model: expected one of {sorted(nas3r.PRESETS)}, "
+                             f"got {train_cfg.model!r}")
+        model_cfg = dataclasses.replace(nas3r.PRESETS[train_cfg.model],
+                                        **{**model_overrides, **given})
+        check_config(train_cfg, model_cfg, tiny)
     except ValueError as err:
         parser.error(str(err))
-    try:
-        check_config(train_cfg, model_cfg)
-    except ValueError as err:
-        parser.error(str(err))
-    return train_cfg, model_cfg
+    return train_cfg, model_cfg, tiny
 
 
-def check_config(cfg, model_cfg):
-    """Raise ValueError on a combination of training and model fields that cannot work."""
-    if cfg.match_weight and not model_cfg.depth_sweep:
-        raise ValueError(f"--match_weight {cfg.match_weight}: needs the plane sweep it scores, "
-                         f"--depth_sweep > 0 (got {model_cfg.depth_sweep})")
-    if cfg.loss_scales < 1:
-        raise ValueError(f"--loss_scales: expected >= 1 (1: full resolution only), "
-                         f"got {cfg.loss_scales}")
-    if cfg.smooth_weight and model_cfg.centres != "depth":
-        raise ValueError(f"--smooth_weight: smooths the inverse depth along each pixel's ray; "
-                         f"needs centres='depth' (got centres={model_cfg.centres!r}, whose "
-                         f"points may lie behind the camera)")
-    if cfg.distill_steps < 0:
-        raise ValueError(f"--distill_steps: expected >= 0, got {cfg.distill_steps}")
-    if cfg.distill_render and not cfg.distill_steps:
-        raise ValueError("--distill_render: renders with the refined cameras, so it needs "
-                         "--distill_steps > 0 (got 0)")
-    if cfg.distill_render and (model_cfg.depth_sweep or model_cfg.centres != "depth"):
-        raise ValueError(f"--distill_render: re-lifts the depth head's depth along the refined "
-                         f"cameras' rays; needs centres='depth' without depth_sweep (got "
-                         f"centres={model_cfg.centres!r}, depth_sweep={model_cfg.depth_sweep})")
+def check_config(cfg, model_cfg, tiny):
+    """Raise ValueError on a combination of fields that cannot work."""
+    if tiny.context_baseline and cfg.n_context < 2:
+        raise ValueError(f"--context-baseline: fixes the scale from >= 2 context views, "
+                         f"got --n-context {cfg.n_context}")
+    size = model_cfg.image_size
+    if len(size) != 2 or any(s % model_cfg.patch_size for s in size):
+        raise ValueError(f"--image-size: expected H,W multiples of the patch size "
+                         f"{model_cfg.patch_size}, got {model_cfg.image_size}")
+    if cfg.supervised and cfg.data != "procedural" and not (Path(cfg.data) / "train").is_dir():
+        raise ValueError(f"--supervised: needs data with ground-truth cameras, got --data "
+                         f"{cfg.data}")
+    if cfg.oracle and cfg.oracle not in beyond_paper.ORACLE_PARTS:
+        raise ValueError(f"--oracle: expected one of {beyond_paper.ORACLE_PARTS} or nothing, "
+                         f"got {cfg.oracle!r}")
+    if cfg.init and cfg.resume:
+        raise ValueError("--init: starts a new run from a checkpoint's weights; --resume true "
+                         "continues this run's own checkpoint: pass one of them")
+    if cfg.lpips_weight and min(model_cfg.image_size) < 16:
+        raise ValueError(f"--lpips-weight: LPIPS needs images of at least 16 px, got "
+                         f"--image-size {model_cfg.image_size} (or pass --lpips-weight 0)")
+
+
+# ----------------------------------------------------------------------------- LPIPS (Eq. 5)
+
+VGG16_FILE = "vgg16-397923af.pth"  # torchvision's ImageNet VGG16, its name in the torch hub cache
+LPIPS_LIN_FILE = "lpips_vgg_v0.1.pth"  # the lpips package's weights/v0.1/vgg.pth, renamed
+VGG16_LAYERS = (64, 64, "pool", 128, 128, "pool", 256, 256, 256, "pool",
+                512, 512, 512, "pool", 512, 512, 512)  # VGG16 "D" up to conv5_3 (Simonyan 2015)
+LPIPS_TAPS = (3, 8, 15, 22, 29)  # `features` indices of relu1_2, 2_2, 3_3, 4_3 and 5_3
+LPIPS_CHANNELS = (64, 128, 256, 512, 512)  # VGG16 width at each tap
+
+
+def vgg16_features():
+    """VGG16 conv layers up to relu5_3 with torchvision's indices (features.0 ... features.28)."""
+    layers, c_in = [], 3
+    for c in VGG16_LAYERS:
+        if c == "pool":
+            layers.append(nn.MaxPool2d(2, 2))
+        else:
+            layers += [nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU()]
+            c_in = c
+    return nn.Sequential(*layers)
+
+
+def lpips_package_weights():
+    """weights/v0.1/vgg.pth of an installed `lpips` package, located without importing it."""
+    spec = importlib.util.find_spec("lpips")
+    if spec is None or spec.origin is None:
+        return None
+    return Path(spec.origin).parent / "weights" / "v0.1" / "vgg.pth"
+
+
+def find_lpips_weights(vgg_path=None, lin_path=None):
+    """Locate the two LPIPS weight files. Returns (vgg_file, lin_file, reason); reason is '' when
+    both exist, else one sentence saying what is missing and which flags supply it.
+
+    vgg_path: torchvision's VGG16 file, or a folder holding VGG16_FILE and LPIPS_LIN_FILE (or
+    the lpips package's name for it, vgg.pth). lin_path: the LPIPS v0.1 lin-layer file. Without
+    paths the torch hub cache is searched (torch.hub.get_dir()/checkpoints, which honours
+    TORCH_HOME), and for the lin layers also an installed `lpips` package. A path given but
+    absent is an error.
+    """
+    for flag, p in (("--lpips-vgg", vgg_path), ("--lpips-lin", lin_path)):
+        if p and not Path(p).exists():
+            raise FileNotFoundError(f"{flag} {p}: no such file or folder")
+    hub = Path(torch.hub.get_dir()) / "checkpoints"
+    if vgg_path and Path(vgg_path).is_dir():  # one folder holding both files
+        folder = Path(vgg_path)
+        vgg_candidates = [folder / VGG16_FILE]
+        lin_candidates = [folder / LPIPS_LIN_FILE, folder / "vgg.pth"]
+    else:
+        vgg_candidates = [Path(vgg_path) if vgg_path else hub / VGG16_FILE]
+        lin_candidates = [hub / LPIPS_LIN_FILE, lpips_package_weights()]
+    if lin_path:
+        lin_candidates = [Path(lin_path)]
+    lin_candidates = [p for p in lin_candidates if p is not None]
+    vgg_file = next((p for p in vgg_candidates if p.is_file()), None)
+    lin_file = next((p for p in lin_candidates if p.is_file()), None)
+    missing = [what for what, found in (("VGG16", vgg_file), ("LPIPS lin", lin_file)) if not found]
+    if not missing:
+        return vgg_file, lin_file, ""
+    return vgg_file, lin_file, (
+        f"LPIPS unavailable: no {' or '.join(missing)} weights in {hub}; pass --lpips-vgg "
+        f"{VGG16_FILE} (torchvision's) and --lpips-lin vgg.pth (the lpips package's), or "
+        f"--lpips-vgg FOLDER holding both")
+
+
+class LPIPS(nn.Module):
+    """LPIPS v0.1 distance with a VGG16 trunk (Zhang et al. 2018), frozen and differentiable.
+
+    Images in [0, 1] go to [-1, 1], are shifted and scaled by the LPIPS constants and pass through
+    VGG16 up to relu5_3. At the five taps the features are unit-normalised over channels, their
+    squared difference is weighted per channel by a learned 1x1 conv (the "lin" layers) and
+    averaged over space; the five numbers are summed. Needs H, W >= 16 (four poolings).
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.features = vgg16_features()
+        self.lins = nn.ModuleList(nn.Conv2d(c, 1, 1, bias=False) for c in LPIPS_CHANNELS)
+        # ScalingLayer of LPIPS v0.1: the ImageNet mean/std expressed for inputs in [-1, 1]
+        self.register_buffer("shift", torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("scale", torch.tensor([0.458, 0.448, 0.450]).view(1, 3, 1, 1),
+                             persistent=False)
+        self.requires_grad_(False)
+        self.eval()
+
+    @classmethod
+    def load(cls, vgg_path=None, lin_path=None):
+        """The LPIPS module with pretrained weights, or None when they are absent (the reason:
+        find_lpips_weights(vgg_path, lin_path)[2]). Never a module with made-up weights."""
+        vgg_file, lin_file, reason = find_lpips_weights(vgg_path, lin_path)
+        if reason:
+            return None
+        module = cls()
+        module.load_weights(vgg_file, lin_file)
+        return module
+
+    def load_weights(self, vgg_file, lin_file):
+        """Load torchvision-format VGG16 (features.N.weight/bias) and lpips-format lin layers
+        (linI.model.1.weight, (1, C, 1, 1)); torch.load with weights_only=True runs no code."""
+        vgg = torch.load(vgg_file, map_location="cpu", weights_only=True)
+        lin = torch.load(lin_file, map_location="cpu", weights_only=True)
+        features = {k[len("features."):]: v for k, v in vgg.items() if k.startswith("features.")}
+        lins = {f"{i}.weight": lin.get(f"lin{i}.model.1.weight") for i in range(len(self.lins))}
+        try:
+            self.features.load_state_dict(features)
+        except RuntimeError as e:
+            raise ValueError(f"{vgg_file}: expected torchvision VGG16 weights: {e}") from None
+        if any(v is None for v in lins.values()):
+            raise ValueError(f"{lin_file}: expected lpips keys lin0.model.1.weight ... lin4, "
+                             f"got {sorted(lin)[:6]}")
+        try:
+            self.lins.load_state_dict(lins)
+        except RuntimeError as e:
+            raise ValueError(f"{lin_file}: lin-layer shapes do not match VGG16: {e}") from None
+
+    def forward(self, pred, target):
+        """pred, target: (..., 3, H, W) in [0, 1], H, W >= 16. Returns the distance (...)."""
+        if pred.shape != target.shape or pred.dim() < 3 or min(pred.shape[-2:]) < 16:
+            raise ValueError(f"pred, target: expected two images (..., 3, H >= 16, W >= 16) of "
+                             f"one shape, got {tuple(pred.shape)} and {tuple(target.shape)}")
+        lead, (H, W) = pred.shape[:-3], pred.shape[-2:]
+        x = torch.cat([pred.reshape(-1, 3, H, W), target.reshape(-1, 3, H, W)])  # (2B, 3, H, W)
+        x = ((2 * x - 1) - self.shift) / self.scale
+        lin_at = dict(zip(LPIPS_TAPS, self.lins))
+        distance = 0
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in lin_at:
+                # unit length over channels; vector_norm's gradient is 0, not NaN, at zero
+                f = x / (torch.linalg.vector_norm(x, dim=1, keepdim=True) + 1e-10)
+                f_pred, f_target = f.chunk(2)  # (B, C, h, w) each
+                distance = distance + lin_at[i]((f_pred - f_target).square()).mean(dim=(1, 2, 3))
+        return distance.reshape(lead)
+
+
+def load_lpips(cfg, rank):
+    """(LPIPS module or None, cfg with the lpips_weight actually used). Without weights the run
+    trains on the MSE alone, says so loudly once, and records lpips_weight = 0."""
+    if cfg.lpips_weight == 0:
+        return None, cfg
+    lpips = LPIPS.load(cfg.lpips_vgg or None, cfg.lpips_lin or None)
+    if lpips is None:
+        if rank == 0:
+            reason = find_lpips_weights(cfg.lpips_vgg or None, cfg.lpips_lin or None)[2]
+            print(f"WARNING: {reason}. This run trains on the MSE alone (lpips_weight "
+                  f"{cfg.lpips_weight} -> 0, as its checkpoint records).", flush=True)
+        return None, dataclasses.replace(cfg, lpips_weight=0.0)
+    return lpips, cfg
+
+
+# ----------------------------------------------------------------------------- the method's step
+
+def render_targets(out, n_context, image_size):
+    """The paper's Eq. 3: the context Gaussians of a NAS3ROutput rendered into its target views
+    (n_context..) with the targets' *predicted* cameras, w2c = inv(c2w) and K. Every gradient of
+    the photometric loss reaches the network through this render (render.py).
+    -> render.RenderOutput with color (B, Vt, H, W, 3), depth and alpha (B, Vt, H, W)."""
+    w2c = render.invert_rigid(out.c2w[:, n_context:])  # (B, Vt, 4, 4)
+    return render.rasterize(out.means, out.quats, out.scales, out.opacities, out.sh,
+                            w2c, out.K[:, n_context:], image_size)
+
+
+def photometric_loss(color, target, lpips, cfg):
+    """Eq. 4-5: MSE + gamma LPIPS, averaged over the target views. color (B, Vt, H, W, 3) the
+    renders, target (B, Vt, 3, H, W) the real images. Returns (loss, mse) as 0-dim tensors."""
+    pred = color.permute(0, 1, 4, 2, 3)  # (B, Vt, 3, H, W)
+    mse = F.mse_loss(pred, target)
+    if lpips is None:
+        return mse, mse
+    return mse + cfg.lpips_weight * lpips(pred, target).mean(), mse
+
+
+def scene_scale(points, valid):
+    """Mean distance from view 0's camera centre of the valid points (B, ..., 3) of each scene
+    -> (B,): the scale that a self-supervised reconstruction leaves free."""
+    distance = points.norm(dim=-1) * valid  # (B, ...)
+    return distance.flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)
+
+
+def supervised_loss(out, batch):
+    """The supervised fine-tuning terms of the paper's BlendedMVS table, on data with ground truth,
+    in view 0's frame: (point maps, rotation, translation), each a 0-dim tensor.
+
+    point maps: the mean distance between the predicted and the true context points, each divided
+    by its own mean distance from view 0's centre (scene_scale: the self-supervised model's scale is
+    arbitrary, so only the shape is compared); 0 where the data has no depth. rotation: the mean
+    geodesic angle (radians) between every view's predicted and true rotation relative to view 0.
+    translation: the mean distance between the predicted and true camera centres, each divided by
+    the same scale (the context cameras' mean distance from view 0 where there is no depth)."""
+    if batch.c2w is None:
+        raise ValueError(f"--supervised: scenes {batch.names} have no ground-truth cameras")
+    n = batch.n_context
+    gt_c2w = batch.c2w.to(out.c2w)  # (B, V, 4, 4), relative to view 0 like the prediction
+    B, Vc, H, W = out.depth.shape
+    pred = out.means.view(B, Vc, H, W, 3)
+    if batch.depth is not None:
+        depth = batch.depth[:, :n].to(pred)
+        valid = torch.isfinite(depth) & (depth > 0)  # (B, Vc, H, W)
+        gt = nas3r.lift_depth(torch.where(valid, depth, 0.0), batch.K[:, :n].to(pred),
+                              gt_c2w[:, :n])  # (B, Vc, H, W, 3)
+        s_pred, s_gt = scene_scale(pred, valid), scene_scale(gt, valid)  # (B,) each
+        rescale = lambda x, s: x / s.view(-1, *[1] * (x.dim() - 1))  # noqa: E731
+        points = (rescale(pred, s_pred) - rescale(gt, s_gt)).norm(dim=-1)[valid].mean()
+    else:
+        ones = torch.ones(B, n - 1, dtype=torch.bool, device=pred.device)
+        s_pred = scene_scale(out.c2w[:, 1:n, :3, 3], ones)
+        s_gt = scene_scale(gt_c2w[:, 1:n, :3, 3], ones)
+        points = pred.new_zeros(())
+    R, R_gt = out.c2w[:, 1:, :3, :3], gt_c2w[:, 1:, :3, :3]  # (B, V - 1, 3, 3)
+    # the geodesic angle from |R - R_gt|_F = 2 sqrt(2) sin(angle / 2): exact at 0, smooth there
+    chord = torch.linalg.vector_norm(R - R_gt, dim=(-2, -1)) / 8 ** 0.5  # (B, V - 1)
+    rotation = 2 * torch.asin(chord.clamp(max=1)).mean()
+    t, t_gt = out.c2w[:, 1:, :3, 3], gt_c2w[:, 1:, :3, 3]  # (B, V - 1, 3)
+    translation = (t / s_pred.clamp_min(1e-6)[:, None, None]
+                   - t_gt / s_gt.clamp_min(1e-6)[:, None, None]).norm(dim=-1).mean()
+    return points, rotation, translation
+
+
+SUPERVISED_WEIGHTS = (1.0, 0.1, 0.01)  # point maps, rotation, translation (the paper)
+
+
+def predict(model, images, n_context, K=None):
+    """The model's NAS3ROutput (a DDP-wrapped one too); the given K reaches only a NAS3R-I model,
+    the uncalibrated one predicts its own; with n_context = V every view is a context view."""
+    config = getattr(model, "module", model).config
+    K = K if config.known_intrinsics else None
+    if images.shape[1] == n_context:
+        return getattr(model, "module", model).reconstruct(images, K)
+    return model(images, n_context=n_context, intrinsics=K)
+
+
+def guard_and_clip(params, cfg):
+    """The authors' step guard: (ok, grad norm). Not ok when a gradient is non-finite or an
+    element exceeds cfg.grad_skip; the gradients are then dropped. Else clip to cfg.grad_clip."""
+    grads = [p.grad for p in params if p.grad is not None and p.grad.numel()]
+    worst = torch.stack([g.abs().max() for g in grads]).max()  # NaN propagates through max
+    if not torch.isfinite(worst) or worst > cfg.grad_skip:
+        for p in params:
+            p.grad = None
+        return False, float("nan")
+    norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+    return True, norm.item()
+
+
+def train_step(model, optimizer, batch, lpips, cfg, step):
+    """One optimiser step of the method on one batch. Returns a dict of float statistics."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr_at(step, cfg)
+    out = predict(model, batch.images, batch.n_context, batch.K)
+    if cfg.oracle:  # a diagnostic: one half from the ground truth
+        out = beyond_paper.with_truth(out, batch, cfg.oracle)
+    rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
+    loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
+    if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
+        terms = supervised_loss(out, batch)
+        loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for p in model.parameters() if p.requires_grad]
+    ok, norm = guard_and_clip(params, cfg)
+    if ok:
+        optimizer.step()
+    return {"loss": loss.item(), "psnr": -10 * math.log10(max(mse.item(), 1e-10)),
+            "grad_norm": norm, "skipped": not ok}
+
+
+def lr_at(step, cfg):
+    """Linear warm-up from lr * warmup_start, then cosine to lr * min_lr_ratio at max_steps."""
+    if step < cfg.warmup_steps:
+        a = step / cfg.warmup_steps
+        return cfg.lr * (cfg.warmup_start + a * (1 - cfg.warmup_start))
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps))
+    cosine = 0.5 * (1 + math.cos(math.pi * progress))
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * cosine)
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -241,21 +565,11 @@ def setup_device(cfg):
     return rank, world_size, device
 
 
-def lr_at(step, cfg):
-    """Linear warm-up from lr * warmup_start, then cosine to lr * min_lr_ratio at max_steps."""
-    if step < cfg.warmup_steps:
-        a = step / cfg.warmup_steps
-        return cfg.lr * (cfg.warmup_start + a * (1 - cfg.warmup_start))
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps))
-    cosine = 0.5 * (1 + math.cos(math.pi * progress))
-    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * cosine)
-
-
 def make_sampler(cfg):
     """The view sampler: a curriculum of data.CURRICULA, or "none" (its final gaps throughout)."""
     name = "procedural" if cfg.curriculum == "none" else cfg.curriculum
     if name not in data.CURRICULA:
-        raise ValueError(f"curriculum: expected 'none' or one of {sorted(data.CURRICULA)}, "
+        raise ValueError(f"--curriculum: expected 'none' or one of {sorted(data.CURRICULA)}, "
                          f"got {cfg.curriculum!r}")
     base = data.CURRICULA[name]
     sampler = dataclasses.replace(base, n_context=cfg.n_context, n_target=cfg.n_target)
@@ -266,220 +580,28 @@ def make_sampler(cfg):
 
 
 def make_datasets(cfg, image_size):
-    """(training source, validation dataset, evaluation index) for procedural or chunk data.
-    Procedural runs validate on the "val" split, never on the test scenes that eval.py reports;
-    a chunk folder has no validation split of its own (pixelSplat's layout), so there it is the
-    folder's test split when present."""
+    """The training source: procedural scenes or a folder of pixelSplat chunks."""
     if cfg.data == "procedural":
-        train = data.ProceduralDataset("train", kind=cfg.scene_kind, image_size=image_size)
-        val = data.ProceduralDataset("val", kind=cfg.scene_kind, image_size=image_size)
-        return train, val, data.make_eval_index(val)
+        return data.ProceduralDataset("train", kind=cfg.scene_kind, image_size=image_size)
     root = Path(cfg.data)
-    if not root.is_dir():
-        raise FileNotFoundError(f"--data: {root} is not a folder of pixelSplat chunks "
-                                f"(expected {root}/train/*.torch)")
-    train = data.ChunkDataset(root, "train", image_size=image_size)
-    test = data.ChunkDataset(root, "test", image_size=image_size) \
-        if (root / "test").is_dir() else None
-    index = data.make_eval_index(test) if test is not None else None
-    return train, test, index
-
-
-def load_lpips(cfg, rank):
-    """LPIPS for the loss, or None (then gamma = 0) with one plain message saying why."""
-    if cfg.lpips_weight == 0:
-        return None
-    folder = cfg.lpips_dir or None
-    lpips = evaluation.LPIPS.load(folder)
-    if lpips is None and rank == 0:
-        stand_in = f" + {cfg.ssim_weight} (1 - SSIM) as a stand-in" if cfg.ssim_weight else " only"
-        scales = f" at {cfg.loss_scales} scales" if cfg.loss_scales > 1 else ""
-        print(f"{evaluation.find_lpips_weights(folder)[2]}. Training with lpips_weight = 0: "
-              f"MSE{scales}{stand_in}.")
-    return lpips
-
-
-# ----------------------------------------------------------------------------- one step
-
-def photometric_loss(color, target, lpips, cfg):
-    """MSE + gamma LPIPS (+ the SSIM stand-in). color (B, Vt, H, W, 3), target (B, Vt, 3, H, W).
-    Returns (loss, mse) as 0-dim tensors."""
-    pred = color.permute(0, 1, 4, 2, 3)  # (B, Vt, 3, H, W)
-    mse = F.mse_loss(pred, target)
-    loss = mse
-    if cfg.loss_scales > 1:
-        loss = loss + multiscale_mse(pred, target, cfg.loss_scales)
-    if lpips is not None:
-        loss = loss + cfg.lpips_weight * lpips(pred, target).mean()
-    if cfg.ssim_weight:
-        loss = loss + cfg.ssim_weight * (1 - evaluation.ssim(pred, target).mean())
-    return loss, mse
-
-
-def multiscale_mse(pred, target, scales):
-    """Sum over s = 1 .. scales - 1 of the MSE of pred and target (B, Vt, 3, H, W) average-pooled
-    by 2^s: the coarse-to-fine pyramid of direct image alignment (Lucas and Kanade 1981; DSO)
-    as a loss. A coarse pixel still overlaps a Gaussian a few fine pixels off, so a depth or pose
-    error of several pixels keeps a gradient towards the target."""
-    pred, target = pred.flatten(0, 1), target.flatten(0, 1)  # (B Vt, 3, H, W)
-    return sum(F.mse_loss(F.avg_pool2d(pred, 2 ** s), F.avg_pool2d(target, 2 ** s))
-               for s in range(1, scales))  # each (B Vt, 3, H / 2^s, W / 2^s); 0 for scales = 1
-
-
-def context_renders(out, n_context, image_size, into_context=False):
-    """Each context view's Gaussians alone, rendered with their predicted cameras into the
-    targets, or with into_context into the context views themselves -> RenderOutput with a
-    context axis: color (B, Vc, V', H, W, 3), depth and alpha (B, Vc, V', H, W), V' = Vt (or
-    Vc). The Gaussians are ordered (view, row, col), so view c's are the c-th block of N / Vc;
-    the Vc renders run as one batch of Vc B scenes."""
-    B, Vc = out.c2w.shape[0], n_context
-    cams = slice(0, Vc) if into_context else slice(Vc, None)
-    w2c = render.invert_rigid(out.c2w[:, cams])  # (B, V', 4, 4)
-    K = out.K[:, cams].repeat(Vc, 1, 1, 1)  # (Vc B, V', 3, 3), context-major like the Gaussians
-    split = lambda x: x.unflatten(1, (Vc, -1)).transpose(0, 1).flatten(0, 1)  # (Vc B, N / Vc, ...)
-    r = render.rasterize(*(split(x) for x in (out.means, out.quats, out.scales, out.opacities,
-                                                   out.sh)), w2c.repeat(Vc, 1, 1, 1), K,
-                         image_size)
-    unfold = lambda x: x.unflatten(0, (Vc, B)).transpose(0, 1)  # (B, Vc, ...)
-    return render.RenderOutput(*(unfold(x) for x in r))
-
-
-def per_context_loss(renders, target, pairs=None):
-    """SfMLearner-style pairwise term: each context's render alone against the target, where it
-    covers it. renders: context_renders' output; target (B, V', 3, H, W). The colour is compared
-    with alpha * target (alpha held constant), so uncovered pixels cost nothing and the term is
-    divided by the mean coverage. In the joint render a misplaced context view blends into the
-    others' pixels; here each context pose (and the target's) meets its own image alone.
-    pairs (Vc, V') bool or None (all): the (context, camera) pairs that count."""
-    alpha = renders.alpha.detach()[..., None]  # (B, Vc, V', H, W, 1)
-    goal = alpha * target.permute(0, 1, 3, 4, 2)[:, None]  # (B, Vc, V', H, W, 3)
-    color = renders.color
-    if pairs is not None:  # (B, Vc, V', ...) -> (B, P, ...), the P chosen pairs
-        color, alpha, goal = color[:, pairs], alpha[:, pairs], goal[:, pairs]
-    return ((color - goal) ** 2).mean() / alpha.mean().clamp_min(1e-3)
-
-
-def cross_context_loss(out, images, n_context):
-    """Stereo between the context views: each context view's Gaussians rendered alone into every
-    other context camera, against that view's own image where they cover it (per_context_loss
-    over the pairs c != c'). The context images are inputs, so nothing leaks; the baseline is
-    the widest of the sample, so a depth error moves pixels furthest here. images (B, Vc, 3, H,
-    W) -> 0-dim. Monodepth's left-right reconstruction (Godard et al. 2017), with both the
-    depth and the relative pose predicted."""
-    renders = context_renders(out, n_context, tuple(images.shape[-2:]), into_context=True)
-    pairs = ~torch.eye(n_context, dtype=torch.bool, device=images.device)  # (Vc, Vc)
-    return per_context_loss(renders, images, pairs)
-
-
-def match_loss(cost):
-    """The context views' photometric consistency under their predicted cameras: nas3r.match_cost
-    (1 - the soft maximum over the sweep's planes of each pixel's cost) averaged over views. It
-    pins the relative pose up to scale, the context pair's share of photometric bundle
-    adjustment, and reaches the cameras through the sweep's sampling positions only (the cost
-    has no weights). cost (B, Vc, D, H, W) -> 0-dim."""
-    return nas3r.match_cost(cost).mean()
-
-
-def smoothness_loss(depth, images):
-    """Monodepth2's edge-aware smoothness (Godard et al. 2019, eq. 3): the gradients of the
-    mean-normalised inverse depth, each weighted by exp(-|image gradient|), so depth may change
-    where the image does. depth (B, Vc, H, W), images (B, Vc, 3, H, W) in [0, 1] -> 0-dim."""
-    disp = 1 / depth
-    disp = disp / disp.mean(dim=(-2, -1), keepdim=True)  # scale-free: the loss cannot shrink it
-    dx = lambda x: (x[..., :, 1:] - x[..., :, :-1]).abs()
-    dy = lambda x: (x[..., 1:, :] - x[..., :-1, :]).abs()
-    edges_x, edges_y = dx(images).mean(2), dy(images).mean(2)  # (B, Vc, H, W - 1), (.., H - 1, W)
-    return (dx(disp) * torch.exp(-edges_x)).mean() + (dy(disp) * torch.exp(-edges_y)).mean()
-
-
-def refined_cameras(model, images, out, n_context, steps):
-    """The head's cameras after `steps` steps of nas3r.refine_poses, as in eval mode but run
-    here in training (no gradient) and without its restarts, grid starts or judge
-    (pose_refine_starts, pose_refine_grid, pose_refine_judge: the distillation screens were
-    measured before they existed, and they make the eval-mode forward several times slower,
-    README): images (B, V, 3, H, W) in [0, 1] -> c2w (B, V, 4, 4)."""
-    net = unwrap(model)
-    c = net.config
-    return nas3r.refine_poses(net.normalise(images), out.K, out.c2w, n_context, c.near, c.far,
-                              steps, baseline=c.context_baseline)[0]
-
-
-def distill_loss(c2w, refined):
-    """Self-distillation of the camera head: the squared difference of the [R | t] rows of its
-    c2w (B, V, 4, 4) from the refined cameras (detached), averaged over views 1.. (view 0 is I
-    in both). The head learns to predict the photometric bundle adjustment's result, so the
-    refinement starts nearer its basin next time: the learnt initial guess of BA-Net (Tang and
-    Tan 2019), here taught by the method's own optimiser instead of ground truth."""
-    return ((c2w[:, 1:, :3] - refined[:, 1:, :3].detach()) ** 2).mean()
-
-
-def with_cameras(out, c2w, n_context):
-    """out with the cameras replaced by c2w (B, V, 4, 4) (detached) and the context Gaussians'
-    centres re-lifted from the same depth along the new cameras' rays (nas3r.lift_depth)."""
-    c2w = c2w.detach()
-    ctx = slice(0, n_context)
-    means = nas3r.lift_depth(out.depth, out.K[:, ctx], c2w[:, ctx])  # (B, Vc, H, W, 3)
-    return dataclasses.replace(out, c2w=c2w, means=means.flatten(1, 3))
-
-
-def guard_and_clip(params, cfg):
-    """The authors' step guard: (ok, grad norm). Not ok when a gradient is non-finite or an
-    element exceeds cfg.grad_skip; the gradients are then dropped. Else clip to cfg.grad_clip."""
-    grads = [p.grad for p in params if p.grad is not None and p.grad.numel()]
-    worst = torch.stack([g.abs().max() for g in grads]).max()  # NaN propagates through max
-    if not torch.isfinite(worst) or worst > cfg.grad_skip:
-        for p in params:
-            p.grad = None
-        return False, float("nan")
-    norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-    return True, norm.item()
-
-
-def train_step(model, optimizer, batch, lpips, cfg, step):
-    """One optimiser step on one batch. Returns a dict of float statistics."""
-    for group in optimizer.param_groups:
-        group["lr"] = lr_at(step, cfg)
-    # the targets rendered with their predicted cameras (K only reaches a NAS3R-I model)
-    out = evaluation.predict(model, batch.images, batch.n_context, batch.K)
-    extra = 0.0
-    if cfg.distill_steps:
-        refined = refined_cameras(model, batch.images, out, batch.n_context, cfg.distill_steps)
-        extra = cfg.distill_weight * distill_loss(out.c2w, refined)
-        if cfg.distill_render:
-            out = with_cameras(out, refined, batch.n_context)
-    rendered = evaluation.render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
-    targets = batch.images[:, batch.n_context:]  # (B, Vt, 3, H, W)
-    loss, mse = photometric_loss(rendered.color, targets, lpips, cfg)
-    loss = loss + extra
-    context = batch.images[:, :batch.n_context]  # (B, Vc, 3, H, W)
-    if cfg.smooth_weight:
-        loss = loss + cfg.smooth_weight * smoothness_loss(out.depth, context)
-    if cfg.per_context_weight:
-        renders = context_renders(out, batch.n_context, tuple(batch.images.shape[-2:]))
-        loss = loss + cfg.per_context_weight * per_context_loss(renders, targets)
-    if cfg.cross_context_weight:
-        loss = loss + cfg.cross_context_weight * cross_context_loss(out, context, batch.n_context)
-    if cfg.match_weight:
-        loss = loss + cfg.match_weight * match_loss(out.cost)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    params = [p for p in model.parameters() if p.requires_grad]
-    ok, norm = guard_and_clip(params, cfg)
-    if ok:
-        optimizer.step()
-    return {"loss": loss.item(), "psnr": -10 * math.log10(max(mse.item(), 1e-10)),
-            "grad_norm": norm, "skipped": not ok}
+    if not (root / "train").is_dir():
+        raise FileNotFoundError(f"--data {root}: expected a folder of pixelSplat chunks "
+                                f"({root}/train/*.torch and index.json)")
+    return data.ChunkDataset(root, "train", image_size=image_size)
 
 
 # ----------------------------------------------------------------------------- checkpoints
 
-def save_checkpoint(path, model, optimizer, stream, step, history, train_cfg, model_cfg):
+def save_checkpoint(path, model, optimizer, stream, step, history, cfgs):
     """Write atomically: a temporary file beside the target, then os.replace (a crash mid-write
-    leaves the previous checkpoint intact). Loadable with torch.load(weights_only=True)."""
+    leaves the previous checkpoint intact). Loadable with torch.load(weights_only=True).
+    cfgs: (TrainConfig, NAS3RConfig, TinyScaleConfig), stored as dicts."""
+    train_cfg, model_cfg, tiny = cfgs
     state = {"model": unwrap(model).state_dict(), "optimizer": optimizer.state_dict(),
              "step": step, "stream": stream.state_dict(), "history": history,
              "train_config": dataclasses.asdict(train_cfg),
              "model_config": dataclasses.asdict(model_cfg),
+             "tiny_scale_config": dataclasses.asdict(tiny),
              "rng": {"torch": torch.get_rng_state(), "python": list(random.getstate()[1])}}
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
@@ -487,20 +609,49 @@ def save_checkpoint(path, model, optimizer, stream, step, history, train_cfg, mo
     os.replace(tmp, path)
 
 
-def load_checkpoint(path, model, optimizer, stream, model_cfg):
+def read_checkpoint(path, flag="--ckpt"):
+    """torch.load a checkpoint (no code runs: weights_only), or one clear error naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{flag} {path}: no checkpoint file there")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file: torch's zip and unpickling errors
+        raise ValueError(f"{flag} {path}: not a readable checkpoint "
+                         f"({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
+    missing = [k for k in ("model", "model_config")
+               if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ValueError(f"{flag} {path}: not a train.py checkpoint (no {', '.join(missing)})")
+    return state
+
+
+def load_checkpoint(path, model, optimizer, stream, cfgs):
     """Restore a run in place; returns (step, history)."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint at {path}")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if state["model_config"] != dataclasses.asdict(model_cfg):
+    state = read_checkpoint(path, "--resume")
+    _, model_cfg, tiny = cfgs
+    if (state["model_config"] != dataclasses.asdict(model_cfg)
+            or state.get("tiny_scale_config") != dataclasses.asdict(tiny)):
         raise ValueError(f"--resume: {path} was trained with another model configuration; "
-                         f"pass the same flags, or another --out_dir")
+                         f"pass the same flags, or another --out-dir")
     unwrap(model).load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     stream.load_state_dict(state["stream"])
     torch.set_rng_state(state["rng"]["torch"])
     random.setstate((3, tuple(state["rng"]["python"]), None))  # (version, Mersenne state, gauss)
     return state["step"], state["history"]
+
+
+def init_weights(path, model, cfgs):
+    """Load a checkpoint's weights into a new run's model (--init): its model configuration must
+    be this run's."""
+    state = read_checkpoint(path, "--init")
+    _, model_cfg, tiny = cfgs
+    if (state["model_config"] != dataclasses.asdict(model_cfg)
+            or state.get("tiny_scale_config", {}) != dataclasses.asdict(tiny)):
+        raise ValueError(f"--init {path}: trained with another model configuration; pass the "
+                         f"flags it was trained with")
+    model.load_state_dict(state["model"])
 
 
 def unwrap(model):
@@ -510,70 +661,116 @@ def unwrap(model):
 # ----------------------------------------------------------------------------- pictures
 
 def save_curves(history, path):
-    """Training loss and PSNR, and validation PSNR / pose AUC@20 beside their baselines (PNG).
-    Drawn on a bare matplotlib Figure, so a notebook's plotting backend is left alone."""
+    """Training loss and PSNR; validation PSNR, pose AUC@20 and rotation error of the network
+    alone beside their baselines (PNG). Drawn on a bare matplotlib Figure, so a notebook's
+    plotting backend is left alone."""
     from matplotlib.figure import Figure
     train = [h for h in history if "loss" in h]
     val = [h for h in history if "val" in h]
-    fig = Figure(figsize=(13, 3.6))
+    fig = Figure(figsize=(15, 4.2))
     axes = fig.subplots(1, 3)
     axes[0].semilogy([h["step"] for h in train], [h["loss"] for h in train])
     axes[0].set(title="training loss", xlabel="step")
     axes[1].plot([h["step"] for h in train], [h["psnr"] for h in train], label="train targets")
     curves = {1: (("psnr", "validation scenes", "o-"),
                   ("psnr_baseline", "copy nearest context", "--")),
-              2: (("auc@20", "model AUC@20", "o-"), ("auc@20_baseline", "pose prior AUC@20", "--"),
+              2: (("auc@20", "network AUC@20", "o-"),
+                  ("auc@20_baseline", "pose prior AUC@20", "--"),
                   ("rot_err", "median rot. err (deg)", "s-"))}
     for i, rows in curves.items():
         for key, label, style in rows:
-            axes[i].plot([h["step"] for h in val], [h["val"][key] for h in val], style, label=label)
-        axes[i].legend()
+            points = [(h["step"], h["val"][key]) for h in val if h["val"].get(key) is not None]
+            if points:
+                axes[i].plot(*zip(*points), style, label=label)
+        if axes[i].lines:
+            axes[i].legend()
     axes[1].set(title="target PSNR (dB)", xlabel="step")
-    axes[2].set(title="validation pose", xlabel="step")
+    axes[2].set(title="validation pose, the network alone", xlabel="step")
     fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def save_image_grid(path, panels, columns, rows=None, title=None):
+    """A labelled grid of images (PNG), each panel about 280 px wide: panels[r][c] (H, W, 3)
+    arrays in [0, 1] (nearest-neighbour upscaled), columns and rows their titles."""
+    from matplotlib.figure import Figure
+    n_rows, n_cols = len(panels), len(panels[0])
+    h, w = panels[0][0].shape[:2]
+    fig = Figure(figsize=(2.8 * n_cols, 2.8 * n_rows * h / w + (0.5 if title else 0.2)),
+                 layout="constrained")
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
+    for r, row in enumerate(panels):
+        for c, image in enumerate(row):
+            axes[r][c].imshow(image.clip(0, 1), interpolation="nearest")
+            axes[r][c].set_xticks([])
+            axes[r][c].set_yticks([])
+            if r == 0:
+                axes[r][c].set_title(columns[c], fontsize=11)
+        if rows:
+            axes[r][0].set_ylabel(rows[r], fontsize=10)
+    if title:
+        fig.suptitle(title, fontsize=12)
     fig.savefig(path, dpi=100)
 
 
 @torch.no_grad()
 def save_strip(path, model, batch):
-    """render | target | depth of the first target of up to 4 scenes, one row each (PNG)."""
-    import imageio.v3 as iio
+    """render | target | rendered depth of the first target of up to 4 scenes (PNG)."""
     model.eval()
-    _, rendered = evaluation.run_model(model, batch.images, batch.n_context, batch.K)
+    out = predict(model, batch.images, batch.n_context, batch.K)
+    rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     model.train()
-    rows = []
+    panels = []
     for b in range(min(4, batch.images.shape[0])):
         depth = rendered.normalized_depth()[b, 0]  # (H, W) depth of the visible surface
-        d = (depth - depth.min()) / (depth.max() - depth.min() + 1e-8)
-        rows.append(torch.cat([rendered.color[b, 0].clamp(0, 1),
-                               batch.images[b, batch.n_context].permute(1, 2, 0),
-                               d[..., None].expand(-1, -1, 3)], dim=1))  # (H, 3W, 3)
-    image = (torch.cat(rows, dim=0).cpu().numpy() * 255).round().astype("uint8")
-    iio.imwrite(path, image)
+        d = ((depth - depth.min()) / (depth.max() - depth.min() + 1e-8)).cpu().numpy()
+        panels.append([rendered.color[b, 0].cpu().numpy(),
+                       batch.images[b, batch.n_context].permute(1, 2, 0).cpu().numpy(),
+                       d[..., None].repeat(3, -1)])
+    save_image_grid(path, panels, ["render, predicted camera", "target", "rendered depth"],
+                    [f"scene {n}" for n in batch.names[:len(panels)]],
+                    "training scenes: the first target of each")
 
 
 # ----------------------------------------------------------------------------- validation
 
-def validate(model, test, index, pose_prior, device, cfg):
-    """Held-out PSNR, pose AUC and depth beside the baselines (eval.evaluate), as flat floats."""
-    m = evaluation.evaluate(unwrap(model), test, index, device=device,
-                            max_scenes=cfg.val_scenes, pose_prior=pose_prior)
-    model_, base = m["model"], m["baseline"]
-    return {"psnr": model_["psnr"], "psnr_baseline": base["psnr"],
-            "auc@10": model_["auc@10"], "auc@20": model_["auc@20"],
-            "auc@10_baseline": base["auc@10"], "auc@20_baseline": base["auc@20"],
-            "rot_err": model_["rot_err_median"], "abs_rel": model_["abs_rel"],
-            "abs_rel_baseline": base["abs_rel"]}
+VAL_KEYS = {"psnr": ("network", "psnr"), "psnr_baseline": ("baseline", "psnr"),
+            "auc@10": ("network", "auc@10"), "auc@20": ("network", "auc@20"),
+            "auc@10_baseline": ("baseline", "auc@10"), "auc@20_baseline": ("baseline", "auc@20"),
+            "rot_err": ("network", "rot_err_median"), "abs_rel": ("network", "abs_rel"),
+            "abs_rel_baseline": ("baseline", "abs_rel"), "depth_corr": ("network", "depth_corr")}
+
+
+def validate(ckpt_path, cfg, step):
+    """eval.py on the checkpoint just written, in a process of its own: the network alone on
+    cfg.val_scenes procedural "val" scenes (or a chunk folder's test split) beside the
+    baselines. Returns the flat numbers of VAL_KEYS."""
+    out_dir = Path(cfg.out_dir) / "val" / f"step_{step:07d}"
+    split = "val" if cfg.data == "procedural" else "test"
+    cmd = [sys.executable, str(Path(__file__).with_name("eval.py")), "--ckpt", str(ckpt_path),
+           "--split", split, "--max-scenes", str(cfg.val_scenes), "--n-figures", "0",
+           "--out", str(out_dir), "--overwrite", "true", "--quiet", "true",
+           "--threads", str(torch.get_num_threads())]
+    if cfg.lpips_vgg or cfg.lpips_lin:
+        cmd += ["--lpips-vgg", cfg.lpips_vgg, "--lpips-lin", cfg.lpips_lin]
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as job:
+        for line in job.stdout:  # eval.py's progress lines, with the time left
+            print(f"val {step:6d} | {line.strip()}", flush=True)
+        error = job.stderr.read()
+    if job.returncode != 0:
+        raise RuntimeError(f"validation at step {step} failed: {error.strip()[-500:]}")
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    return {key: metrics[side].get(name) for key, (side, name) in VAL_KEYS.items()}
 
 
 def format_val(step, v):
-    fmt = lambda x: "  n/a" if x is None else f"{x:5.1f}"
-    rel = lambda x: " n/a" if x is None else f"{x:.3f}"
-    return (f"val {step:6d} | psnr {fmt(v['psnr'])} (copy {fmt(v['psnr_baseline'])}) | "
-            f"auc@10/20 {fmt(v['auc@10'])}/{fmt(v['auc@20'])} "
-            f"(prior {fmt(v['auc@10_baseline'])}/{fmt(v['auc@20_baseline'])}) | "
-            f"rot {fmt(v['rot_err'])} deg | abs-rel {rel(v['abs_rel'])} "
-            f"(const {rel(v['abs_rel_baseline'])})")
+    fmt = lambda x: "  n/a" if x is None else f"{x:5.1f}"  # noqa: E731
+    rel = lambda x: " n/a" if x is None else f"{x:.3f}"  # noqa: E731
+    return (f"val {step:6d} | network alone: psnr {fmt(v['psnr'])} (copy "
+            f"{fmt(v['psnr_baseline'])}) | auc@10/20 {fmt(v['auc@10'])}/{fmt(v['auc@20'])} "
+            f"(prior {fmt(v['auc@10_baseline'])}/{fmt(v['auc@20_baseline'])}) | rot "
+            f"{fmt(v['rot_err'])} deg | abs-rel {rel(v['abs_rel'])} (const "
+            f"{rel(v['abs_rel_baseline'])}) | depth corr {rel(v['depth_corr'])}")
 
 
 # ----------------------------------------------------------------------------- the run
@@ -585,42 +782,44 @@ def format_eta(seconds):
 
 
 def main(argv=None):
-    cfg, model_cfg = parse_args(argv)
+    cfg, model_cfg, tiny = parse_args(argv)
     rank, world_size, device = setup_device(cfg)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = print if rank == 0 else (lambda *a, **k: None)
-
+    log = (lambda *a: print(*a, flush=True)) if rank == 0 else (lambda *a: None)
     torch.manual_seed(cfg.seed)
-    model = nas3r.NAS3R(model_cfg).to(device)
-    image_size = model_cfg.image_size
+    model = beyond_paper.build_model(model_cfg, tiny).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
                                   weight_decay=cfg.weight_decay)
-    train, test, index = make_datasets(cfg, image_size)
-    stream = data.TrainStream(train, make_sampler(cfg), cfg.batch_size, cfg.seed, rank,
-                              world_size, flip_prob=cfg.flip_prob)
-    lpips = load_lpips(cfg, rank)
+    stream = data.TrainStream(make_datasets(cfg, model_cfg.image_size), make_sampler(cfg),
+                              cfg.batch_size, cfg.seed, rank, world_size, flip_prob=cfg.flip_prob)
+    lpips, cfg = load_lpips(cfg, rank)
     lpips = lpips.to(device) if lpips is not None else None
     step, history = 0, []
-    ckpt_path = out_dir / "ckpt.pt"
+    if cfg.init:
+        init_weights(cfg.init, model, (cfg, model_cfg, tiny))
+        log(f"weights from {cfg.init}")
     if cfg.resume:
-        step, history = load_checkpoint(ckpt_path, model, optimizer, stream, model_cfg)
-        log(f"resumed from {ckpt_path} at step {step}")
+        step, history = load_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream,
+                                        (cfg, model_cfg, tiny))
+        log(f"resumed from {out_dir / 'ckpt.pt'} at step {step}")
     if world_size > 1:
         # vggt's unused point-map head (point_head) and a lone CroCo view leave weights unused
         unused = model_cfg.point_head or model_cfg.arch == "croco"
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=unused)
-    pose_prior = None
-    if rank == 0 and cfg.val_every and index is not None and cfg.data == "procedural":
-        pose_prior = evaluation.pose_prior_from_dataset(train, index)
     n_params = sum(p.numel() for p in model.parameters())
     log(f"NAS3R {cfg.model}: {n_params / 1e6:.2f} M parameters on {device} x{world_size}, "
-        f"{image_size[0]}x{image_size[1]}, batch {cfg.batch_size} x {cfg.n_context}+"
-        f"{cfg.n_target} views, steps {step} -> {cfg.max_steps}")
-    run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, device,
-        rank, test, index, pose_prior, log)
+        f"{model_cfg.image_size[0]}x{model_cfg.image_size[1]}, batch {cfg.batch_size} x "
+        f"{cfg.n_context}+{cfg.n_target} views, steps {step} -> {cfg.max_steps}")
+    if tiny.active:
+        log(f"beyond the paper (beyond_paper.py): {tiny}")
+    if cfg.oracle:
+        part = "cameras come" if cfg.oracle == "cameras" else "depth comes"
+        log(f"DIAGNOSTIC: the {part} from the ground truth in training (--oracle "
+            f"{cfg.oracle}); this is not self-supervised NAS3R")
+    run(model, optimizer, stream, lpips, (cfg, model_cfg, tiny), step, history, device, rank, log)
     if world_size > 1:
         log(f"ranks in sync: {ranks_in_sync(model)}")
         # DDP's reducer holds the process group and sits in reference cycles: left to the
@@ -640,47 +839,48 @@ def ranks_in_sync(model):
     return bool(torch.equal(lo, hi))
 
 
-def run(model, optimizer, stream, lpips, cfg, model_cfg, step, history, device,
-        rank, test, index, pose_prior, log):
-    """The training loop: steps, log lines, validation, checkpoints and pictures."""
-    out_dir = Path(cfg.out_dir)
+def run(model, optimizer, stream, lpips, cfgs, step, history, device, rank, log):
+    """The training loop: steps, log lines, checkpoints, validation and pictures."""
+    cfg = cfgs[0]
+    out_dir, ckpt = Path(cfg.out_dir), Path(cfg.out_dir) / "ckpt.pt"
     end = min(cfg.max_steps, cfg.stop_step) if cfg.stop_step else cfg.max_steps
     t_start, window, first = time.time(), [], step
     skipped = sum(1 for h in history if h.get("skipped_step"))
+    save = lambda: save_checkpoint(ckpt, model, optimizer, stream, step, history, cfgs)  # noqa
     while step < end:
         t0 = time.time()
-        batch = stream.next(step).to(device)
-        stats = train_step(model, optimizer, batch, lpips, cfg, step)
+        stats = train_step(model, optimizer, stream.next(step).to(device), lpips, cfg, step)
         step += 1
         skipped += stats["skipped"]
         if stats["skipped"]:
             history.append({"step": step, "skipped_step": True})
         window.append((stats, time.time() - t0))
         if step % cfg.log_every == 0 or step == end:
-            history.append(log_line(step, window, skipped, stream, cfg, t_start, first, end, log))
+            history.append(log_line(step, window, skipped, stream, t_start, first, end, cfg, log))
             window = []
-        if rank == 0 and cfg.val_every and test is not None and step % cfg.val_every == 0:
-            v = validate(model, test, index, pose_prior, device, cfg)
-            history.append({"step": step, "val": v})
-            log(format_val(step, v))
         timed_out = cfg.max_minutes and time.time() - t_start > 60 * cfg.max_minutes
-        if rank == 0 and (step % cfg.ckpt_every == 0 or step == end or timed_out):
-            save_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream, step, history, cfg,
-                            model_cfg)
+        validating = rank == 0 and cfg.val_every and step % cfg.val_every == 0
+        if rank == 0 and (step % cfg.ckpt_every == 0 or step == end or timed_out or validating):
+            save()
+        if validating:
+            log(f"val {step:6d} | the network alone on {cfg.val_scenes} held-out scenes (eval.py)")
+            history.append({"step": step, "val": validate(ckpt, cfg, step)})
+            log(format_val(step, history[-1]["val"]))
+            save()  # the checkpoint's history holds the validation too
         if timed_out:
-            log(f"stopping at step {step}: --max_minutes {cfg.max_minutes} reached")
+            log(f"stopping at step {step}: --max-minutes {cfg.max_minutes} reached")
             break
-    if rank == 0:
+    if rank == 0 and step > first:
         save_curves(history, out_dir / "curves.png")
         save_strip(out_dir / "strip.png", unwrap(model), stream.next(end).to(device))
         (out_dir / "history.json").write_text(json.dumps(history, indent=0))
-        log(f"done: {out_dir}/ckpt.pt, curves.png, strip.png, history.json")
+        log(f"done: {ckpt}, curves.png, strip.png, history.json in {out_dir}")
 
 
-def log_line(step, window, skipped, stream, cfg, t_start, first, end, log):
+def log_line(step, window, skipped, stream, t_start, first, end, cfg, log):
     """Print one fixed-format line and return its numbers for the history."""
     kept = [s for s, _ in window if not s["skipped"]] or [window[-1][0]]
-    mean = lambda k: sum(s[k] for s in kept) / len(kept)
+    mean = lambda k: sum(s[k] for s in kept) / len(kept)  # noqa: E731
     ms = 1000 * sum(t for _, t in window) / len(window)
     elapsed = time.time() - t_start
     eta = elapsed / max(1, step - first) * (end - step)
@@ -692,5 +892,19 @@ def log_line(step, window, skipped, stream, cfg, t_start, first, end, log):
     return row
 
 
+def cli(main_fn, argv):
+    """Run a command's main; a bad file or value ends in one line on stderr and exit code 1, the
+    traceback only with --debug."""
+    debug = "--debug" in argv
+    try:
+        main_fn([a for a in argv if a != "--debug"])
+    except (ValueError, OSError, RuntimeError, KeyError) as err:
+        if debug:
+            raise
+        name = Path(sys.argv[0]).name
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        sys.exit(f"{name}: error: {message} (--debug for the traceback)")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    cli(main, sys.argv[1:])

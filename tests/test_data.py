@@ -370,8 +370,25 @@ def test_llff_round_trip_rescales_to_loaded_images(tmp_path):
     assert_same(loaded, scene, 1 / 255)
     (detected,) = data.load_scenes(tmp_path, factor=2)
     assert torch.equal(detected.c2w, loaded.c2w)
-    with pytest.raises(FileNotFoundError, match="images"):
-        data.load_llff(tmp_path)                                   # no full-size images/
+    # only images_2/ exists: it is what loads without a factor too
+    assert torch.equal(data.load_llff(tmp_path).images, loaded.images)
+    with pytest.raises(FileNotFoundError, match="--llff-factor 4"):
+        data.load_llff(tmp_path, factor=4)
+
+
+def test_llff_picks_the_smallest_copy_that_covers_the_input(tmp_path):
+    """Several images_N/: the smallest copy at least as large as image_size (full 48 x 64 /
+    N), else the largest copy; images/ wins whenever it exists."""
+    scene = small_scene()                                          # 24 x 32 frames
+    write_llff(tmp_path, scene, full_size=(96, 128))
+    for n in (2, 4, 8):
+        (tmp_path / f"images_{n}").mkdir()
+    assert data.llff_folder(tmp_path, None, (24, 32), 96, 128).name == "images_4"
+    assert data.llff_folder(tmp_path, None, (12, 16), 96, 128).name == "images_8"
+    assert data.llff_folder(tmp_path, None, (90, 120), 96, 128).name == "images_2"
+    assert data.llff_folder(tmp_path, 8, (90, 120), 96, 128).name == "images_8"
+    (tmp_path / "images").mkdir()
+    assert data.llff_folder(tmp_path, None, (24, 32), 96, 128).name == "images"
 
 
 def test_llff_forward_facing_camera_looks_along_plus_z(tmp_path):

@@ -16,6 +16,7 @@ import data
 import eval as ev
 import nas3r
 import render
+import train
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -132,18 +133,18 @@ def lpips_files(tmp_path_factory):
     """Random weights written in torchvision's VGG16 format and in the lpips package's format."""
     folder = tmp_path_factory.mktemp("lpips")
     torch.manual_seed(0)
-    features = ev.vgg16_features()
+    features = train.vgg16_features()
     vgg = {f"features.{k}": v for k, v in features.state_dict().items()}
     vgg["classifier.0.weight"] = torch.zeros(4, 4)  # torchvision files carry the classifier too
     lin = {f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1)
-           for i, c in enumerate(ev.LPIPS_CHANNELS)}
-    torch.save(vgg, folder / ev.VGG16_FILE)
+           for i, c in enumerate(train.LPIPS_CHANNELS)}
+    torch.save(vgg, folder / train.VGG16_FILE)
     torch.save(lin, folder / "vgg.pth")
     return folder
 
 
 def test_lpips_loads_both_formats_and_behaves_like_a_distance(lpips_files):
-    lp = ev.LPIPS.load(lpips_files / ev.VGG16_FILE, lpips_files / "vgg.pth")
+    lp = train.LPIPS.load(lpips_files / train.VGG16_FILE, lpips_files / "vgg.pth")
     assert lp is not None and not any(p.requires_grad for p in lp.parameters())
     gen = torch.Generator().manual_seed(4)
     x, y = torch.rand(2, 3, 3, 16, 16, generator=gen), torch.rand(2, 3, 3, 16, 16, generator=gen)
@@ -152,14 +153,14 @@ def test_lpips_loads_both_formats_and_behaves_like_a_distance(lpips_files):
     torch.testing.assert_close(d_swapped, d)
     torch.testing.assert_close(d_same, torch.zeros(2, 3))
     # a folder holding both files loads the same weights
-    from_folder = ev.LPIPS.load(lpips_files).state_dict()
+    from_folder = train.LPIPS.load(lpips_files).state_dict()
     assert all(torch.equal(v, from_folder[k]) for k, v in lp.state_dict().items())
 
 
 def test_lpips_first_tap_matches_direct_computation(lpips_files):
     """With only the first lin layer non-zero, LPIPS is the spatial mean of w . (unit f(x) - unit
     f(y))^2 at relu1_2, f written out here with two convolutions on the LPIPS-scaled input."""
-    lp = ev.LPIPS.load(lpips_files)
+    lp = train.LPIPS.load(lpips_files)
     for lin in lp.lins[1:]:
         lin.weight.zero_()
     gen = torch.Generator().manual_seed(5)
@@ -178,7 +179,7 @@ def test_lpips_first_tap_matches_direct_computation(lpips_files):
 
 
 def test_lpips_gradient_is_finite_on_black_images(lpips_files):
-    lp = ev.LPIPS.load(lpips_files)
+    lp = train.LPIPS.load(lpips_files)
     x = torch.zeros(1, 3, 16, 16, requires_grad=True)
     y = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(6))
     lp(x, y).sum().backward()
@@ -187,19 +188,19 @@ def test_lpips_gradient_is_finite_on_black_images(lpips_files):
 
 def test_lpips_weights_from_torch_home_or_unavailable(lpips_files, tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
-    vgg, lin, reason = ev.find_lpips_weights()
+    vgg, lin, reason = train.find_lpips_weights()
     if lin is None:  # no installed lpips package either: both reported missing
-        assert ev.LPIPS.load() is None and "VGG16" in reason and "lin" in reason
+        assert train.LPIPS.load() is None and "VGG16" in reason and "lin" in reason
         assert str(tmp_path) in reason
     checkpoints = tmp_path / "hub" / "checkpoints"
     checkpoints.mkdir(parents=True)
-    (checkpoints / ev.VGG16_FILE).write_bytes((lpips_files / ev.VGG16_FILE).read_bytes())
-    (checkpoints / ev.LPIPS_LIN_FILE).write_bytes((lpips_files / "vgg.pth").read_bytes())
-    vgg, lin, reason = ev.find_lpips_weights()
-    assert reason == "" and vgg == checkpoints / ev.VGG16_FILE
-    assert isinstance(ev.LPIPS.load(), ev.LPIPS)
-    with pytest.raises(FileNotFoundError, match="lin_path"):
-        ev.find_lpips_weights(lin_path=tmp_path / "absent.pth")
+    (checkpoints / train.VGG16_FILE).write_bytes((lpips_files / train.VGG16_FILE).read_bytes())
+    (checkpoints / train.LPIPS_LIN_FILE).write_bytes((lpips_files / "vgg.pth").read_bytes())
+    vgg, lin, reason = train.find_lpips_weights()
+    assert reason == "" and vgg == checkpoints / train.VGG16_FILE
+    assert isinstance(train.LPIPS.load(), train.LPIPS)
+    with pytest.raises(FileNotFoundError, match="--lpips-lin"):
+        train.find_lpips_weights(lin_path=tmp_path / "absent.pth")
 
 
 # ----------------------------------------------------------------------------- pose metrics
@@ -458,7 +459,8 @@ def checkpoint(tmp_path_factory):
     model = nas3r.NAS3R(config)
     path = tmp_path_factory.mktemp("run") / "ckpt.pt"
     torch.save({"model": model.state_dict(), "model_config": dataclasses.asdict(config),
-                "train_config": {"scene_kind": "room", "data": "procedural"}, "step": 0}, path)
+                "tiny_scale_config": {}, "step": 0,
+                "train_config": {"scene_kind": "room", "data": "procedural"}}, path)
     return path
 
 
@@ -501,16 +503,16 @@ def test_evaluate_numbers_against_direct_computation(checkpoint):
         pred = out.c2w[0].double().numpy()
         rel_pred = np.linalg.inv(pred[0]) @ pred[nc - 1]
         rot_model = angle_deg((np.trace(rel_pred[:3, :3].T @ R) - 1) / 2)
-        assert record["model"]["rot"] == pytest.approx(rot_model, abs=1e-3)
+        assert record["network"]["rot"] == pytest.approx(rot_model, abs=1e-3)
         d, g = out.depth[0, 0].double().numpy().ravel(), scene.depth[0].double().numpy().ravel()
         d = d * np.sort(g)[(g.size - 1) // 2] / np.sort(d)[(d.size - 1) // 2]
-        assert record["model"]["abs_rel"][0] == pytest.approx(np.mean(np.abs(d - g) / g), rel=1e-4)
+        assert record["network"]["abs_rel"][0] == pytest.approx(np.mean(np.abs(d - g) / g), rel=1e-4)
         m_g = np.sort(g)[(g.size - 1) // 2]
         const = np.mean(np.abs(m_g - g) / g)
         assert record["baseline"]["abs_rel"][0] == pytest.approx(const, rel=1e-6)
-    pose = [r["model"]["pose"] for r in m["scenes"]]
-    assert m["model"]["auc@20"] == pytest.approx(ev.pose_auc(pose)[2])
-    assert m["model"]["lpips"] is None and any("LPIPS unavailable" in n for n in m["notes"])
+    pose = [r["network"]["pose"] for r in m["scenes"]]
+    assert m["network"]["auc@20"] == pytest.approx(ev.pose_auc(pose)[2])
+    assert m["network"]["lpips"] is None and any("LPIPS unavailable" in n for n in m["notes"])
 
 
 def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
@@ -521,7 +523,7 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
     assert "PSNR (dB)" in printed and "nearest context image" in printed and "LPIPS" in printed
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["n_scenes"] == 2 and metrics["baseline"]["auc@20"] is not None
-    assert math.isfinite(metrics["model"]["psnr"]) and len(metrics["pose_prior_direction"]) == 3
+    assert math.isfinite(metrics["network"]["psnr"]) and len(metrics["pose_prior_direction"]) == 3
     scene_dir = out / "test-000000000"
     for name in ("strip.png", "depth.png", "cameras.png", "flythrough.gif", "gaussians.ply",
                  "transforms.json"):
@@ -529,68 +531,45 @@ def test_cli_evaluates_procedural_scenes(checkpoint, tmp_path, capsys):
     assert ev.read_ply(scene_dir / "gaussians.ply")["means"].shape == (2 * 32 * 32, 3)
 
 
-def test_cli_val_split_and_pose_refinement(checkpoint, tmp_path, capsys):
-    """--split val evaluates the validation scenes; --pose-refine-steps rebuilds the model with
-    that many bundle-adjustment steps (0: none; the notes say which), which moves its cameras, and
-    --pose-refine-starts / --pose-refine-survivors with its restarts, --pose-refine-grid with
-    its grid starts and --pose-refine-judge with its final judge (which move them again);
-    --depth-stereo switches the stereo depth (the notes say so); a procedural split other than
+def test_cli_val_split_and_the_bundle_adjustment_measure(checkpoint, tmp_path, capsys):
+    """--split val evaluates the validation scenes; --bundle-adjust-steps adds the test-time
+    measure as its own column beside the network's, which it leaves as it was (the same numbers
+    as without it), moves the cameras, and names in the notes; a procedural split other than
     test / val is refused."""
     args = ["--ckpt", str(checkpoint), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
-            "--prior-scenes", "6", "--n-figures", "0",
-            "--pose-refine-judge", "false",  # the preset's judge off, but where said (last wins)
-            "--depth-stereo", "false"]  # and its stereo depth
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--out", str(tmp_path / "plain")])
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
-                    "--pose-refine-grid", "0", "--out", str(tmp_path / "ba")])
+            "--prior-scenes", "6", "--n-figures", "0", "--split", "val"]
+    ev.main(args + ["--out", str(tmp_path / "plain")])
+    ev.main(args + ["--bundle-adjust-steps", "4", "--out", str(tmp_path / "ba")])
+    printed = capsys.readouterr().out
     plain, ba = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("plain", "ba"))
     assert [r["name"] for r in plain["scenes"]] == ["val-000000000", "val-000000001"]
-    assert not any("bundle adjustment" in n for n in plain["notes"])
-    assert any("4 steps of photometric bundle adjustment" in n for n in ba["notes"])
-    assert all(a["model"]["rot"] != b["model"]["rot"]
-               for a, b in zip(plain["scenes"], ba["scenes"]))
-    assert ba["baseline"] == plain["baseline"]  # the baselines do not depend on the model
-    for survivors in ("1", "7"):
-        ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "6",
-                        "--pose-refine-grid", "0", "--pose-refine-survivors", survivors,
-                        "--out", str(tmp_path / survivors)])
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
-                    "--pose-refine-grid", "8", "--out", str(tmp_path / "grid")])
-    one, every, grid = (json.loads((tmp_path / d / "metrics.json").read_text())
-                        for d in ("1", "7", "grid"))
-    assert any("restarted from 6 directions" in n for n in one["notes"])
-    assert any("restarted from the 8 best planar motions of 408" in n for n in grid["notes"])
-    assert not any("restarted" in n for n in ba["notes"])
-    assert one["scenes"][0]["model"]["rot"] != ba["scenes"][0]["model"]["rot"]
-    cams = lambda m: [(r["model"]["rot"], r["model"]["trans"]) for r in m["scenes"]]
-    assert cams(one) != cams(every)  # 1 survivor or all 7 go through the fine half
-    assert cams(grid) != cams(ba)
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
-                    "--pose-refine-grid", "8", "--pose-refine-survivors", "9",
-                    "--pose-refine-judge", "true", "--out", str(tmp_path / "judged")])
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "4", "--pose-refine-starts", "0",
-                    "--pose-refine-grid", "8", "--pose-refine-survivors", "9",
-                    "--pose-refine-judge", "false", "--out", str(tmp_path / "unjudged")])
-    judged, unjudged = (json.loads((tmp_path / d / "metrics.json").read_text())
-                        for d in ("judged", "unjudged"))
-    assert any("judged at full resolution in colour" in n for n in judged["notes"])
-    assert not any("judged" in n for n in unjudged["notes"])
-    assert cams(judged) != cams(unjudged)
-    ev.main(args + ["--split", "val", "--pose-refine-steps", "0", "--depth-stereo", "true",
-                    "--out", str(tmp_path / "stereo")])
-    stereo = json.loads((tmp_path / "stereo" / "metrics.json").read_text())
-    assert any("two-view stereo" in n for n in stereo["notes"])
-    assert not any("stereo" in n for n in plain["notes"] + judged["notes"])
-    model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), depth_stereo=True)
-    assert model.config.depth_stereo
-    with pytest.raises(ValueError, match="pose_refine_survivors"):
-        ev.main(args + ["--pose-refine-survivors", "0", "--out", str(tmp_path / "x")])
-    with pytest.raises(ValueError, match="pose_refine_grid"):
-        ev.main(args + ["--pose-refine-grid", "409", "--out", str(tmp_path / "x")])
-    model, _ = ev.load_checkpoint(checkpoint, torch.device("cpu"), pose_refine_steps=7)
-    assert model.config.pose_refine_steps == 7
+    assert plain["measures"] == {} and set(ba["measures"]) == {"bundle adjustment"}
+    assert ba["network"] == plain["network"] and ba["baseline"] == plain["baseline"]
+    assert all(r["measures"]["bundle adjustment"]["rot"] != r["network"]["rot"]
+               for r in ba["scenes"])
+    assert any("bundle adjustment: a test-time tool" in n for n in ba["notes"])
+    header = [line for line in printed.splitlines() if line.startswith("metric")][-1]
+    assert header.split()[:3] == ["metric", "network", "bundle"]  # the network comes first
     with pytest.raises(ValueError, match="--split"):
-        ev.main(args + ["--split", "train", "--out", str(tmp_path / "x")])
+        ev.main(args[:-2] + ["--split", "train", "--out", str(tmp_path / "x")])
+
+
+def test_each_evaluation_writes_a_folder_of_its_own(checkpoint, tmp_path, capsys):
+    """Without --out an evaluation writes RUN/eval/<what was evaluated>, and a second run into
+    the same folder is refused unless --overwrite true."""
+    run = tmp_path / "run"
+    run.mkdir()
+    ckpt = run / "ckpt.pt"
+    ckpt.write_bytes(checkpoint.read_bytes())
+    args = ["--ckpt", str(ckpt), "--n-scenes", "1", "--gaps", "4", "--n-targets", "1",
+            "--prior-scenes", "4", "--n-figures", "0"]
+    ev.main(args)
+    ev.main(args + ["--bundle-adjust-steps", "2"])
+    assert (run / "eval" / "procedural-test" / "metrics.json").is_file()
+    assert (run / "eval" / "procedural-test-ba2" / "metrics.json").is_file()
+    with pytest.raises(FileExistsError, match="--overwrite true"):
+        ev.main(args)
+    ev.main(args + ["--overwrite", "true"])
 
 
 def test_cli_on_an_exported_instant_ngp_scene(checkpoint, tmp_path, capsys):
@@ -609,7 +588,7 @@ def test_cli_on_an_exported_instant_ngp_scene(checkpoint, tmp_path, capsys):
     ev.main(["--ckpt", str(checkpoint), "--data", str(folder), "--gaps", "4", "--n-targets", "1",
              "--n-figures", "0", "--out", str(tmp_path / "eval")])
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-    assert metrics["n_scenes"] == 1 and metrics["model"]["abs_rel"] is None  # no depth here
+    assert metrics["n_scenes"] == 1 and metrics["network"]["abs_rel"] is None  # no depth here
     assert any("pose prior from the evaluation scenes" in n for n in metrics["notes"])
     assert "depth abs-rel" not in capsys.readouterr().out
 

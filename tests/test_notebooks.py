@@ -5,8 +5,7 @@
 Each notebook is executed with nbclient in a fresh python3 kernel, from notebooks/ as its working
 directory, with NAS3R_QUICK=1 (the same cells, smaller budgets: a few training steps, fewer scenes
 and Adam steps); the saved notebooks are not modified. A few minutes for all four on a 2-core
-CPU (the whole test suite took 458 s in a clean-clone CI run). Training runs write to
-runs/notebook_0*_quick/ (ignored by git). Besides running without an
+CPU. Training runs write to runs/notebook_0*_quick/ (ignored by git). Besides running without an
 error, each notebook's key printed result is checked: a property where one is cheap (the gradient
 check passes, a masked model's context outputs do not move when the targets change), else that the
 table or figure was produced.
@@ -53,14 +52,24 @@ def check_gaussian_splatting(nb, text):
 
 def check_bundle_adjustment(nb, text):
     assert "share below 2 deg" in text and "transl. direction err" in text
-    assert re.search(r"restarts: within 20 deg on \d+ of 2 pairs", text), text[-2000:]
-    assert re.search(r"grid: within 20 deg on \d+ of 2 pairs", text), text[-2000:]
-    assert n_images(nb) >= 8
+    # section 4, beyond_paper.bundle_adjust from a perturbed start and from a far one
+    near = re.search(r"bundle adjustment from the near start .*: rot\. error ([\d.]+) -> "
+                     r"([\d.]+) deg, transl\. direction error [\d.]+ -> [\d.]+ deg "
+                     r"\(medians of 2 pairs\)", text)
+    assert near, text[-2000:]
+    assert float(near[2]) < float(near[1])  # a few degrees of yaw are corrected
+    assert "bundle adjustment from the far start" in text
+    assert "match cost never above its start: True" in text  # it keeps its best iterate
+    assert n_images(nb) >= 8  # render, pose (2), joint, sweep, landscape, gaps, cost slices
 
 
 def check_training(nb, text):
     assert re.search(r"this run, step 3 \(\d+ scenes\)", text), text[-2000:]
     assert "pose AUC@20" in text and "depth abs-rel" in text
+    # the network alone first; the test-time bundle adjustment in a column of its own, so labelled
+    assert re.search(r"^metric\s+network\s+bundle adjustment\s+baseline", text, re.M), text[-2000:]
+    assert "bundle adjustment: a test-time tool beyond the paper" in text
+    assert re.search(r"^the network alone: PSNR [\d.]+ dB \(copy [\d.]+\)", text, re.M)
     assert n_images(nb) >= 4  # curves, render strips, depth, cameras
     # the full-scale preset is configured and counted without allocating its weights
     assert re.search(r"NAS3R \(vggt\) at \(224, 224\): [\d.]+ M parameters", text), text[-2000:]
@@ -73,6 +82,10 @@ def check_variants(nb, text):
     assert leak("NAS3R") == [0.0, 0.0, 0.0]  # masked: context outputs ignore the targets
     assert max(leak("unmasked attention")) > 0  # unmasked: they do not
     assert "seed-to-seed difference" in text
+    # a new variant: TinyScaleNAS3R's replaced stage, and a subclass defined in the notebook
+    assert "def cameras(self, camera_tokens" in text
+    assert ("keeps the rule (no target reaches a context output): UnitSceneNAS3R True, "
+            "UnitSceneAllViewsNAS3R False") in text, text[-2000:]
     assert n_images(nb) >= 1  # the bar plot, drawn after train.main has run
 
 

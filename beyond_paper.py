@@ -1,0 +1,344 @@
+"""beyond_paper.py: what this project adds to NAS3R. None of it is in the paper; all of it is off
+unless asked for, and every number it changes is reported beside the network's own.
+
+1. Measures for the tiny scale (TinyScaleConfig, TinyScaleNAS3R: a subclass of nas3r.NAS3R that
+   replaces two of its stages). They are part of the network, in training and at test time alike,
+   and train.py's tiny run switches them on (--correlation-radius 8 --correlation-symmetric true
+   --context-baseline 0.5; EXPERIMENTS.md has what was measured with and without them):
+   - cost-volume tokens (correlation_features): a parameter-free correlation of each view's
+     locally normalised image with view 0's, at 81 shifts, added to the patch tokens and, pooled
+     per image quarter (correlation_summary), to the camera head's normalised tokens. At 64 px
+     the tiny camera tokens alone learnt no pose, even with the true poses as labels; matching
+     costs are what classical flow and pose networks feed their regressors;
+   - a fixed context baseline (normalise_baseline): the photometric loss cannot tell a scene from
+     its scaled copy, and without a fixed scale the tiny model shrank translations and depth
+     together onto the depth range's near bound.
+2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
+   truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
+3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
+   of the predicted cameras by direct alignment of each view with its partner over a plane sweep
+   (eval.py --bundle-adjust-steps N; notebook 02 builds it up). It reads no ground truth and no
+   property of the procedural generator.
+
+TinyScaleNAS3R is also the worked example of a variant: subclass nas3r.NAS3R, replace a stage
+(tokens, cameras or centres), keep the attention mask's rule (no context output may read a
+target image), and test that rule (tests/test_beyond_paper.py).
+Shapes and camera conventions are those of render.py's docstring.
+"""
+import math
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import nas3r
+from render import invert_rigid, quat_to_rotmat
+
+
+# ----------------------------------------------------------------------------- tiny-scale measures
+
+@dataclass(frozen=True)
+class TinyScaleConfig:
+    """The tiny scale's measures; the defaults (all off) are the paper's NAS3R."""
+    correlation_radius: int = 0      # > 0: cost-volume tokens, shifts up to this many pixels
+    correlation_symmetric: bool = False  # view 0's cost volume against view 1 instead of itself
+    context_baseline: float = 0.0    # > 0: the context views' mean distance from view 0 is this
+
+    def __post_init__(self):
+        if self.correlation_radius < 0:
+            raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
+        if self.context_baseline < 0:
+            raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
+        if self.correlation_symmetric and not self.correlation_radius:
+            raise ValueError("correlation_symmetric: needs correlation_radius > 0")
+
+    @property
+    def active(self):
+        return self.correlation_radius > 0 or self.context_baseline > 0
+
+
+def build_model(config, tiny=None):
+    """nas3r.NAS3R(config), or TinyScaleNAS3R where the tiny-scale measures are on."""
+    tiny = tiny or TinyScaleConfig()
+    return TinyScaleNAS3R(config, tiny) if tiny.active else nas3r.NAS3R(config)
+
+
+def correlation_shifts(radius):
+    """The (dy, dx) pixel shifts in [-radius, radius] with step max(1, radius // 4), row-major:
+    a 9 x 9 grid when radius is a multiple of 4 (radius 8: every second pixel)."""
+    step = max(1, radius // 4)
+    offsets = range(-(radius // step) * step, radius + 1, step)
+    return [(dy, dx) for dy in offsets for dx in offsets]
+
+
+def box_filter(x, window):
+    """Mean over a window x window box around each pixel, boxes cropped at the border (as
+    avg_pool2d with count_include_pad=False): x (..., H, W). Separable running sums (cumsum)."""
+    r = window // 2
+
+    def box_sum(t, dim):  # sum over [i - r, i + r] along dim (-1 or -2), zeros beyond the border
+        pad = (r + 1, r) if dim == -1 else (0, 0, r + 1, r)
+        c = F.pad(t, pad).cumsum(dim)
+        n = t.shape[dim]
+        return c.narrow(dim, window, n) - c.narrow(dim, 0, n)
+
+    ones = x.new_ones(x.shape[-2:])
+    return box_sum(box_sum(x, -1), -2) / box_sum(box_sum(ones, -1), -2)
+
+
+def local_normalise(images, window=5):
+    """Grey level minus its local mean, over its local standard deviation (window x window box):
+    what the cost volume and the plane sweep correlate, blind to brightness and contrast. 0.02
+    keeps flat regions near 0. images (B, V, 3, H, W) -> (B, V, H, W)."""
+    grey = images.mean(2)  # (B, V, H, W)
+    mu = box_filter(grey, window)
+    sigma = (box_filter(grey * grey, window) - mu * mu).clamp_min(0).sqrt()
+    return (grey - mu) / (sigma + 0.02)
+
+
+def correlation_features(images, radius, patch_size, window=5, view0_partner=0):
+    """A cost volume against view 0, as classical flow and pose networks feed their regressors.
+
+    Each view's grey image g_v is normalised locally (local_normalise), and for every shift d of
+    correlation_shifts(radius) the product g_v(x) g_0(x + d) is averaged over each patch: largest
+    at the shift by which the patch reappears in view 0. Parameter-free, without gradient.
+    view0_partner is the view that view 0 is compared with: 0 (itself) tells view 0 nothing; 1
+    (a context view, correlation_symmetric) gives view 0's tokens its parallax too. Views other
+    than 0 read only their own image and view 0's, so no target reaches a context view.
+    images (B, V, 3, H, W) -> (B, V, P, S), P = (H / p)(W / p) patches, S shifts.
+    """
+    B, V, _, H, W = images.shape
+    g = local_normalise(images, window)  # (B, V, H, W)
+    r = radius
+    partners = [view0_partner] + [0] * (V - 1)  # the view each view is compared with
+    ref = F.pad(g[:, partners], (r, r, r, r), mode="replicate")  # (B, V, H + 2r, W + 2r)
+    out = [F.avg_pool2d(g * ref[..., r + dy:r + dy + H, r + dx:r + dx + W], patch_size)
+           for dy, dx in correlation_shifts(radius)]  # each (B, V, H / p, W / p)
+    return torch.stack(out, -1).flatten(2, 3)  # (B, V, P, S)
+
+
+def correlation_summary(cost, grid, radius, temperature=0.02):
+    """What the camera tokens get of the cost volume: for each image quarter its mean cost per
+    shift, and its soft-argmax shift (dy, dx) / radius under softmax(cost / temperature), so a
+    rotation, nearly a uniform shift, is a linear readout. cost (B, V, P, S), P = h w of grid
+    -> (B, V, 4 S + 8)."""
+    B, V, P, S = cost.shape
+    maps = cost.movedim(-1, 2).unflatten(-1, grid).flatten(0, 1)  # (B V, S, h, w)
+    quarters = F.adaptive_avg_pool2d(maps, 2).flatten(2).transpose(1, 2)  # (B V, 4, S)
+    shifts = cost.new_tensor(correlation_shifts(radius)) / radius  # (S, 2)
+    expected = (quarters / temperature).softmax(-1) @ shifts  # (B V, 4, 2)
+    return torch.cat([quarters.flatten(1), expected.flatten(1)], -1).unflatten(0, (B, V))
+
+
+def normalise_baseline(c2w, n_context, baseline, eps=0.01):
+    """Rescale the camera centres of c2w (B, V, 4, 4), relative to view 0, by
+    baseline / sqrt(m^2 + eps^2), m the mean distance of context views 1 .. n_context - 1 from view
+    0: the photometric loss cannot tell a scene from its scaled copy (depths and translations
+    together), and this fixes that scale from the context views alone, so the masked attention's
+    invariance to targets still holds. eps keeps the zero-translation start finite: there the
+    centres stay at 0 and grow with gain baseline / eps until m passes eps."""
+    if n_context < 2:
+        raise ValueError(f"context_baseline needs n_context >= 2, got {n_context}")
+    centres = c2w[..., :3, 3]  # (B, V, 3); view 0's is 0
+    m = centres[:, 1:n_context].norm(dim=-1).mean(1)  # (B,)
+    gain = baseline / (m.square() + eps ** 2).sqrt()  # (B,)
+    return nas3r.rigid(c2w[..., :3, :3], centres * gain[:, None, None])
+
+
+class TinyScaleNAS3R(nas3r.NAS3R):
+    """NAS3R with the tiny scale's measures (module docstring): the cost volume enters the patch
+    tokens (tokens) and the camera head (cameras), and the context baseline is fixed (cameras)."""
+
+    def __init__(self, config, tiny):
+        super().__init__(config)
+        self.tiny = tiny
+        if tiny.correlation_radius:
+            n_shifts = len(correlation_shifts(tiny.correlation_radius))
+            width = config.dec_dim if config.arch == "croco" else 2 * config.dec_dim
+            per_view = nas3r.TwoStack if config.arch == "croco" else (lambda make: make())
+            self.correlation_embed = nn.Linear(n_shifts, config.enc_dim)
+            self.correlation_camera = per_view(lambda: nn.Linear(4 * n_shifts + 8, width))
+
+    def tokens(self, x, grid, n_context, K_token):
+        """nas3r.NAS3R.tokens with the cost volume added to the encoder's patch tokens; the camera
+        tokens come back with the cost volume's summary appended (B, V, C + 4 S + 8), for
+        cameras to split off."""
+        radius = self.tiny.correlation_radius
+        if not radius:
+            return super().tokens(x, grid, n_context, K_token)
+        B, V = x.shape[:2]
+        partner = 1 if self.tiny.correlation_symmetric and n_context >= 2 else 0
+        with torch.no_grad():
+            cost = correlation_features(x, radius, self.config.patch_size, view0_partner=partner)
+        with self.autocast(x):
+            patches = self.encoder(x.flatten(0, 1)).unflatten(0, (B, V))  # (B, V, P, enc_dim)
+            patches = patches + self.correlation_embed(cost.to(patches.dtype))
+            hooks, camera = self.decoder(patches, grid, n_context, K_token)
+        summary = correlation_summary(cost, grid, radius).to(x.dtype)  # (B, V, 4 S + 8)
+        return {i: t.to(x.dtype) for i, t in hooks.items()}, torch.cat([camera.to(x.dtype),
+                                                                         summary], -1)
+
+    def cameras(self, camera_tokens, n_context, image_size, intrinsics, extra=None):
+        """nas3r.NAS3R.cameras with the cost volume's summary, projected, added to the camera
+        head's normalised tokens, and the context baseline fixed afterwards."""
+        if self.tiny.correlation_radius:
+            n_summary = 4 * len(correlation_shifts(self.tiny.correlation_radius)) + 8
+            camera_tokens, summary = camera_tokens.split(
+                [camera_tokens.shape[-1] - n_summary, n_summary], -1)
+            extra = self.correlation_camera(summary)  # (B, V, C)
+        c2w, K = super().cameras(camera_tokens, n_context, image_size, intrinsics, extra)
+        if self.tiny.context_baseline > 0:
+            c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)
+        return c2w, K
+
+
+# ----------------------------------------------------------------------------- a diagnostic
+
+ORACLE_PARTS = ("cameras", "depth")
+
+
+def with_truth(out, batch, part):
+    """A diagnostic, never a method (train.py --oracle): the network's output with one half
+    replaced by the ground truth and the Gaussian centres lifted again (nas3r.lift_depth), so
+    that training asks which half fails to learn. "cameras": the true c2w and K of every view,
+    the depth the network's; "depth": the true context depth, the cameras the network's (run it
+    with --context-baseline 0: the true depth's scale is the scene's, not the fixed baseline's).
+    out: NAS3ROutput; batch: data.Batch with ground truth -> NAS3ROutput."""
+    if part not in ORACLE_PARTS:
+        raise ValueError(f"--oracle: expected one of {ORACLE_PARTS}, got {part!r}")
+    if batch.c2w is None or (part == "depth" and batch.depth is None):
+        raise ValueError(f"--oracle {part}: scenes {batch.names} have no ground truth for it")
+    n = batch.n_context
+    c2w, K, depth = out.c2w, out.K, out.depth
+    if part == "cameras":
+        c2w, K = batch.c2w.to(c2w), batch.K.to(K)
+    else:
+        depth = batch.depth[:, :n].to(depth)
+    means = nas3r.lift_depth(depth, K[:, :n], c2w[:, :n])  # (B, Vc, H, W, 3)
+    return replace(out, c2w=c2w, K=K, depth=depth, means=means.flatten(1, 3))
+
+
+# ----------------------------------------------------------------------------- test-time tool
+
+@dataclass(frozen=True)
+class BundleAdjustConfig:
+    """Test-time photometric bundle adjustment of the predicted cameras (bundle_adjust)."""
+    steps: int = 40                  # normalised gradient steps: 1/4 resolution, then 1/2
+    planes: int = 16                 # inverse-depth planes of the sweep, in the model's range
+    rot_step: float = 4.0            # first rotation step (degrees); steps fall 8x geometrically
+    move_step: float = 0.3           # first step of the translation direction (unit vector)
+
+    def __post_init__(self):
+        if self.steps < 1 or self.planes < 2:
+            raise ValueError(f"bundle adjustment: expected steps >= 1 and planes >= 2, "
+                             f"got {self.steps} and {self.planes}")
+
+
+def plane_sweep(g, K, c2w, planes, window=5):
+    """Each view against its partner (view 1 for view 0, view 0 for the others): every pixel p of
+    view v placed at each depth d_k on its ray, X = d_k K_v^-1 [p + 0.5, 1], moved into the
+    partner's camera (c2w_u^-1 c2w_v), projected with K_u; the partner's normalised image is
+    sampled there (bilinear, 0 outside) and multiplied with v's own, averaged over a window x
+    window box (classical MVS: Collins 1996; MVSNet, Yao et al. 2018). Differentiable in c2w.
+    g (B, V, H, W) local_normalise'd; K (B, V, 3, 3); c2w (B, V, 4, 4); planes (D,)
+    -> cost (B, V, D, H, W), high where the views agree."""
+    B, V, H, W = g.shape
+    partners = [1] + [0] * (V - 1)
+    to_partner = invert_rigid(c2w[:, partners]) @ c2w  # (B, V, 4, 4): camera v -> camera u
+    eye = torch.eye(4, dtype=g.dtype, device=g.device).expand(B, V, 4, 4)
+    rays = nas3r.lift_depth(torch.ones_like(g), K, eye)  # (B, V, H, W, 3): K^-1 [p + 0.5, 1]
+    turned = torch.einsum("bvij,bvhwj->bvhwi", to_partner[..., :3, :3], rays)
+    X = planes.view(-1, 1, 1, 1) * turned[:, :, None] + to_partner[:, :, None, None, None, :3, 3]
+    z = X[..., 2].clamp_min(1e-3)  # (B, V, D, H, W); points behind the partner are masked below
+    Ku = K[:, partners][:, :, None, None, None]  # (B, V, 1, 1, 1, 3, 3)
+    u = Ku[..., 0, 0] * X[..., 0] / z + Ku[..., 0, 2]  # pixel coordinates, centres at + 0.5
+    v = Ku[..., 1, 1] * X[..., 1] / z + Ku[..., 1, 2]
+    grid = torch.stack([2 * u / W - 1, 2 * v / H - 1], -1)  # (B, V, D, H, W, 2), corners +-1
+    warped = F.grid_sample(g[:, partners].flatten(0, 1)[:, None], grid.flatten(0, 1).flatten(1, 2),
+                           align_corners=False).view(B, V, len(planes), H, W)
+    warped = warped * (X[..., 2] > 1e-3)
+    return box_filter(g[:, :, None] * warped, window)  # (B, V, D, H, W)
+
+
+def match_cost(cost, temperature=0.02):
+    """Photometric inconsistency of a plane sweep, per view: 1 - T logsumexp_k(cost_k / T), the
+    soft maximum over planes, averaged over pixels; small when every pixel finds a depth at which
+    its neighbourhood reappears in the partner view. cost (B, V, D, H, W) -> (B, V)."""
+    return 1 - (temperature * torch.logsumexp(cost / temperature, dim=2)).mean((-2, -1))
+
+
+def downsample_view(images, K, factor):
+    """Average-pool images (B, V, 3, H, W) by an integer factor, K (B, V, 3, 3) with them."""
+    small = F.avg_pool2d(images.flatten(0, 1), factor).unflatten(0, images.shape[:2])
+    return small, K * K.new_tensor([1 / factor, 1 / factor, 1.0])[:, None]
+
+
+def group_scores(terms, n_context):
+    """(B, V) per-view terms -> the score each view's camera is judged by: the context views'
+    sum for every context view (they move together), a target's own term for each target."""
+    group = terms[:, :n_context].sum(1, keepdim=True).expand(-1, n_context)
+    return torch.cat([group, terms[:, n_context:]], 1)
+
+
+def bundle_adjust(images, K, c2w, n_context, near, far, cfg=BundleAdjustConfig()):
+    """Photometric bundle adjustment of the cameras c2w (B, V, 4, 4), view 0 fixed at I.
+
+    Every other view gets a rotation increment w (R <- R q(w), q the quaternion [1, w / 2]) and
+    a change of its translation's direction (its length, the scene's free scale, is kept), chosen
+    by normalised gradient descent on the match_cost of the plane sweep against its partner:
+    direct alignment with the depth marginalised over planes, in the spirit of DSO (Engel et al.
+    2018) and BA-Net (Tang and Tan 2019). Coarse to fine: the first half of the steps at 1/4
+    resolution (a wider basin), the rest at 1/2; step sizes fall 8x. A context camera moves by
+    the context views' terms alone and each target by its own, so no context camera reads a
+    target image, and each keeps its best iterate at 1/2 resolution (never worse than the
+    start). images (B, V, 3, H, W) in [0, 1]; K (B, V, 3, 3); near, far: the depth range
+    -> refined c2w (B, V, 4, 4), detached.
+    """
+    images, K, c2w = images.detach(), K.detach(), c2w.detach()
+    B, V = c2w.shape[:2]
+    planes = 1 / torch.linspace(1 / near, 1 / far, cfg.planes, dtype=c2w.dtype, device=c2w.device)
+    pyramid = {f: (local_normalise(x), k) for f in (4, 2)
+               for x, k in [downsample_view(images, K, f)]}
+    dist = c2w[:, 1:, :3, 3].norm(dim=-1, keepdim=True)  # (B, V - 1, 1), kept
+    start = c2w[:, 1:, :3, 3] / dist.clamp_min(1e-6)  # (B, V - 1, 3) translation directions
+
+    def apply(w, d):  # rotation increments w and directions d (B, V - 1, 3) -> c2w (B, V, 4, 4)
+        R = c2w[:, 1:, :3, :3] @ quat_to_rotmat(torch.cat([torch.ones_like(w[..., :1]), w / 2], -1))
+        return torch.cat([c2w[:, :1], nas3r.rigid(R, dist * F.normalize(d, dim=-1))], 1)
+
+    def terms(f, c):  # the plane sweep's match cost at 1/f resolution -> (B, V)
+        g, K_f = pyramid[f]
+        return match_cost(plane_sweep(g, K_f, c, planes))
+
+    best = c2w
+    best_score = group_scores(terms(2, c2w), n_context)  # (B, V)
+    w, d = torch.zeros_like(start), start.clone()
+    unit = lambda x: x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # noqa: E731
+    for i in range(cfg.steps + 1):  # the last pass only scores the last iterate
+        f = 4 if i < cfg.steps // 2 else 2
+        with torch.enable_grad():
+            w, d = w.requires_grad_(), d.requires_grad_()
+            c = apply(w, d)
+            t = terms(f, c)  # (B, V)
+            gw, gd = torch.autograd.grad(t.sum(), [w, d])
+        if f == 2:  # the iterate this step starts from is a candidate
+            score = group_scores(t.detach(), n_context)
+            better = score < best_score  # (B, V)
+            best = torch.where(better[..., None, None], c.detach(), best)
+            best_score = torch.minimum(score, best_score)
+        if i == cfg.steps:
+            break
+        decay = 0.125 ** (i / max(1, cfg.steps - 1))
+        w = (w - math.radians(cfg.rot_step) * decay * unit(gw)).detach()
+        d = (d - cfg.move_step * decay * unit(gd)).detach()
+    return best
+
+
+def bundle_adjusted(out, images, n_context, near, far, cfg=BundleAdjustConfig()):
+    """A NAS3ROutput with its cameras refined by bundle_adjust and its Gaussian centres lifted
+    again from the same depth along the refined rays (nas3r.lift_depth); all else unchanged."""
+    c2w = bundle_adjust(images, out.K, out.c2w, n_context, near, far, cfg)
+    ctx = slice(0, n_context)
+    means = nas3r.lift_depth(out.depth, out.K[:, ctx], c2w[:, ctx])  # (B, Vc, H, W, 3)
+    return replace(out, c2w=c2w, means=means.flatten(1, 3))
