@@ -296,7 +296,6 @@ def bundle_adjust(images, K, c2w, n_context, near, far, cfg=BundleAdjustConfig()
     -> refined c2w (B, V, 4, 4), detached.
     """
     images, K, c2w = images.detach(), K.detach(), c2w.detach()
-    B, V = c2w.shape[:2]
     planes = 1 / torch.linspace(1 / near, 1 / far, cfg.planes, dtype=c2w.dtype, device=c2w.device)
     pyramid = {f: (local_normalise(x), k) for f in (4, 2)
                for x, k in [downsample_view(images, K, f)]}
