@@ -556,8 +556,7 @@ class TwoStack(nn.Module):
 # ----------------------------------------------------------------------------- camera heads
 
 def init_output(linear, bias):
-    """Zero weights and a given bias: the head outputs `bias` for any input at initialisation,
-    which is how NAS3R starts every camera at the identity pose with focal = image size."""
+    """Zero weights, a given bias: the head outputs `bias` at init (NAS3R's identity cameras)."""
     with torch.no_grad():
         linear.weight.zero_()
         linear.bias.copy_(torch.tensor(bias, dtype=linear.bias.dtype))
