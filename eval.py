@@ -675,6 +675,8 @@ def run_model(model, images, n_context, K=None):
 
 
 def render_or_none(out, n_context, image_size):
+    """The targets of a NAS3ROutput rendered with their predicted cameras (train.render_targets),
+    or None when every view is a context view."""
     if out.c2w.shape[1] == n_context:
         return None
     return train.render_targets(out, n_context, image_size)
@@ -986,8 +988,8 @@ def training_source(path, image_size):
 
 def add_flag(group, name, **kwargs):
     """A flag spelt --n-scenes, with --n_scenes accepted too (the style of train.py's flags)."""
-    group.add_argument(name, *([name.replace("-", "_").replace("__", "--", 1)]
-                               if "-" in name[2:] else []), **kwargs)
+    alias = "--" + name[2:].replace("-", "_")
+    group.add_argument(name, *([alias] if alias != name else []), **kwargs)
 
 
 def parse_args(argv=None):

@@ -490,10 +490,10 @@ SUPERVISED_WEIGHTS = (1.0, 0.1, 0.01)  # point maps, rotation, translation (the 
 def predict(model, images, n_context, K=None):
     """The model's NAS3ROutput (a DDP-wrapped one too); the given K reaches only a NAS3R-I model,
     the uncalibrated one predicts its own; with n_context = V every view is a context view."""
-    config = getattr(model, "module", model).config
-    K = K if config.known_intrinsics else None
+    net = getattr(model, "module", model)  # inside DDP or not
+    K = K if net.config.known_intrinsics else None
     if images.shape[1] == n_context:
-        return getattr(model, "module", model).reconstruct(images, K)
+        return net.reconstruct(images, K)
     return model(images, n_context=n_context, intrinsics=K)
 
 
