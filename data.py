@@ -474,6 +474,7 @@ class ProceduralConfig:
     yaw_rate: tuple = (0.4, 1.2)          # mean turn per frame, either direction
     sideways_deg: float = 90.0            # motion direction within +-this of the view direction
     wobble_deg: float = 4.0               # amplitude of the slow yaw and pitch oscillation
+    pure_motion: float = 0.0              # chance that a room's camera only turns or only steps
     # turntables (DTU-like orbits around an object)
     orbit_radius: tuple = (2.2, 3.5)      # camera distance to the object's centre (kept clear)
     elevation_deg: tuple = (15.0, 35.0)   # camera elevation above the centre
@@ -482,6 +483,19 @@ class ProceduralConfig:
     satellites: tuple = (1, 3)            # small objects around the central one (inclusive)
     backdrop: tuple = (5.5, 8.0)          # half-size of the room around the turntable
 
+
+
+# Procedural training scenes by name (train.py --train-scenes). "walks" are the test rooms' own
+# distribution. "well_posed" is for learning pose at 64 px: a wide view (at 90 degrees what tells
+# a yaw from a sideways step is as large as the motion itself, at 60 about a third), near objects
+# before far walls for parallax, longer steps, turn and step drawn independently, and a third of
+# the paths turning on the spot or stepping without turning. Validation and test stay walks.
+SCENE_CONFIGS = {
+    "walks": ProceduralConfig(),
+    "well_posed": ProceduralConfig(fov_deg=(75.0, 100.0), step=(0.05, 0.12), yaw_rate=(0.2, 1.5),
+                                   room_objects=(5, 8), object_distance=(1.0, 3.0),
+                                   clearance=0.8, pure_motion=0.3),
+}
 
 def _random_material(rng, frequency):
     """Texture parameters of one material: a pattern, a contrasting palette, a scale."""
@@ -542,11 +556,19 @@ def _room_path(rng, n, cfg):
                                                                                   + phase[0])
     pitch = 0.5 * wob * torch.sin(2 * math.pi * 1.3 * s + phase[1])
     roll = 0.2 * wob * torch.sin(2 * math.pi * 0.7 * s + phase[2])
-    heading = yaw + math.radians(rng.uniform(-cfg.sideways_deg, cfg.sideways_deg))
-    step = rng.uniform(*cfg.step) * torch.stack([torch.sin(heading), torch.zeros(n),
-                                                 torch.cos(heading)], -1)  # (F, 3)
+    offset = math.radians(rng.uniform(-cfg.sideways_deg, cfg.sideways_deg))
+    length = rng.uniform(*cfg.step)
+    bob = 0.05 * torch.sin(2 * math.pi * 2 * s + phase[3])          # a slight walking bob
+    pure = rng.random() if cfg.pure_motion > 0 else 1.0  # no draw: the default rooms unchanged
+    if pure < cfg.pure_motion / 2:                                 # turn on the spot
+        length, bob = 0.0, torch.zeros_like(bob)
+    elif pure < cfg.pure_motion:                                   # step without turning
+        yaw, pitch, roll = torch.full_like(yaw, yaw[0].item()), 0 * pitch, 0 * roll
+    heading = yaw + offset
+    step = length * torch.stack([torch.sin(heading), torch.zeros(n), torch.cos(heading)],
+                                -1)  # (F, 3)
     position = torch.cumsum(step, 0) - step[0]                     # starts at the origin
-    position[:, 1] = 0.05 * torch.sin(2 * math.pi * 2 * s + phase[3])  # a slight walking bob
+    position[:, 1] = bob
     return _euler_c2w(yaw, pitch, roll, position)
 
 
@@ -892,11 +914,14 @@ class TrainStream:
 
 # ----------------------------------------------------------------------------- evaluation index
 
-def make_eval_index(dataset, gaps=(5, 10, 15), n_targets=3, seed=0):
-    """{scene name: {"context": [i, j], "target": [k, ...], "gap": g}} for every scene.
+def make_eval_index(dataset, gaps=(5, 10, 15), n_targets=3, seed=0, n_context=2):
+    """{scene name: {"context": [i, .., j], "target": [k, ...], "gap": g}} for every scene.
 
     The same JSON form as the real datasets' evaluation index files, plus a "gap" per entry so
-    evaluation can bin by it; scene k gets gaps[k % len(gaps)]. Scenes too short get None
+    evaluation can bin by it; scene k gets gaps[k % len(gaps)]. n_context views: the first and
+    last frames of the gap and the others uniform between them (the paper's protocol for 5 and 10
+    views), no frame used twice (ViewSampler); the gap grows where it leaves too little room.
+    Scenes too short get None
     (null: skipped, as in the real files). Evaluate an entry with
     make_batch([dataset.scene(dataset.find(name), e["context"] + e["target"])], len(e["context"])).
     """
@@ -906,7 +931,7 @@ def make_eval_index(dataset, gaps=(5, 10, 15), n_targets=3, seed=0):
     index = {}
     for k in range(len(dataset)):
         name = dataset.name(k)
-        sampler = ViewSampler(n_target=n_targets, fixed_gap=gaps[k % len(gaps)])
+        sampler = ViewSampler(n_context, n_targets, fixed_gap=gaps[k % len(gaps)])
         try:
             context, target = sampler.sample(dataset.num_frames(k), 0,
                                              random.Random(f"{seed}:{name}"))

@@ -11,7 +11,9 @@ The protocol, for every scene of an evaluation index
      target images, all on images clipped to [0, 1];
   4. pose: the relative pose of the last context view w.r.t. the first, predicted against ground
      truth: rotation error, translation-direction error, their maximum, and its AUC at 5, 10 and
-     20 degrees (the protocol of SuperGlue, Sarlin et al. 2020, used on RE10K since);
+     20 degrees (the protocol of SuperGlue, Sarlin et al. 2020, used on RE10K since); with more
+     than two context views (--n-context N) also the AUC over every pair of context views, as
+     the paper reports it for 5 and 10 views;
   5. depth, where the data has it: abs-rel and tau < 1.25 after per-image median scaling, since
      predictions are only defined up to scale, and the per-scene correlation with the truth
      (a depth that is one template for every scene correlates about 0).
@@ -35,6 +37,7 @@ transforms.json.
     python eval.py --ckpt runs/tiny/ckpt.pt                       # procedural test scenes
     python eval.py --ckpt runs/tiny/ckpt.pt --bundle-adjust-steps 40   # + a test-time measure
     python eval.py --ckpt runs/tiny/ckpt.pt --split val           # train.py's validation scenes
+    python eval.py --ckpt runs/tiny/ckpt.pt --n-context 5         # 5 context views, all pairs
     python eval.py --ckpt RUN/ckpt.pt --data PATH --index FILE    # a real data set + its index
     python eval.py --ckpt RUN/ckpt.pt --images DIR                # your own photos, 2 or more
 
@@ -170,6 +173,14 @@ def pose_errors(c2w_pred, c2w_gt):
     rot = rotation_error(rel_pred[..., :3, :3], rel_gt[..., :3, :3])
     trans = translation_error(rel_pred[..., :3, 3], rel_gt[..., :3, 3])
     return {"rot": rot, "trans": trans, "pose": torch.maximum(rot, trans)}
+
+
+def pair_pose_errors(c2w_pred, c2w_gt):
+    """max(rot, trans) of every pair i < j of views, pose_errors of views (i, j), in pair order
+    (0, 1), (0, 2), .., (V - 2, V - 1). c2w_pred, c2w_gt: (V, 4, 4) -> (V (V - 1) / 2,)."""
+    V = c2w_gt.shape[-3]
+    pairs = [[i, j] for i in range(V) for j in range(i + 1, V)]
+    return torch.stack([pose_errors(c2w_pred[p], c2w_gt[p])["pose"] for p in pairs])
 
 
 def pose_auc(errors, thresholds=(5, 10, 20)):
@@ -718,6 +729,7 @@ def side_scores(batch, out, rendered, lpips):
     if batch.c2w is not None:
         scores.update({k: v.item() for k, v in pose_errors(out.c2w[0, :nc],
                                                            batch.c2w[0, :nc]).items()})
+        scores["pair_pose"] = pair_pose_errors(out.c2w[0, :nc], batch.c2w[0, :nc]).tolist()
     if batch.depth is not None:
         abs_rel, tau = depth_metrics(out.depth[0], batch.depth[0, :nc])  # (Vc,) each
         scores.update(abs_rel=abs_rel.tolist(), tau=tau.tolist(),
@@ -736,6 +748,9 @@ def baseline_scores(entry, batch, lpips, pose_prior):
         gt = batch.c2w[0, :nc]  # (Vc, 4, 4)
         prior = pose_errors(prior_c2w(pose_prior, gt), gt[[0, -1]])
         scores.update({k: v.item() for k, v in prior.items()})
+        pairs = [[i, j] for i in range(nc) for j in range(i + 1, nc)]  # the prior for each pair
+        scores["pair_pose"] = [pose_errors(prior_c2w(pose_prior, gt), gt[p])["pose"].item()
+                               for p in pairs]
     if batch.depth is not None:
         gt = batch.depth[0, :nc]
         abs_rel, tau = depth_metrics(torch.ones_like(gt), gt)
@@ -754,6 +769,10 @@ def summarize_side(records):
     summary.update({f"auc@{t}": a for t, a in zip((5, 10, 20), aucs)})
     for k in ("rot", "trans"):
         summary[f"{k}_err_median"] = float(np.median(errors[k])) if errors[k] else None
+    pairs = [e for r in records for e in r.get("pair_pose", [])]
+    many = any(len(r.get("pair_pose", [])) > 1 for r in records)  # two views: the same AUC
+    aucs = pose_auc(pairs) if many else [None] * 3
+    summary.update({f"pairs_auc@{t}": a for t, a in zip((5, 10, 20), aucs)})
     corr = [r["depth_corr"] for r in records if r.get("depth_corr") is not None]
     summary["depth_corr"] = float(np.median(corr)) if corr else None
     return summary
@@ -838,7 +857,8 @@ def evaluation_notes(measures, lpips):
     """What a reader of an evaluation's table needs to know, one sentence each."""
     notes = ["network: the model alone, targets rendered with its predicted cameras, no "
              "test-time alignment",
-             "pose: last context view relative to the first",
+             "pose: last context view relative to the first; 'all pairs' (more than two "
+             "context views): every pair of context views",
              "depth: each map median-scaled to the ground truth; depth corr: median over scenes "
              "of the per-scene correlation with the true depth"]
     notes += [f"{m}: a test-time tool beyond the paper, applied to the network's output (no "
@@ -882,6 +902,9 @@ TABLE_ROWS = (  # metric key, label, number format, baseline group
     ("lpips", "LPIPS", "{:.3f}", "nvs"),
     ("auc@5", "pose AUC@5", "{:.1f}", "pose"), ("auc@10", "pose AUC@10", "{:.1f}", "pose"),
     ("auc@20", "pose AUC@20", "{:.1f}", "pose"),
+    ("pairs_auc@5", "pose AUC@5, all pairs", "{:.1f}", "pose"),
+    ("pairs_auc@10", "pose AUC@10, all pairs", "{:.1f}", "pose"),
+    ("pairs_auc@20", "pose AUC@20, all pairs", "{:.1f}", "pose"),
     ("rot_err_median", "median rot. error (deg)", "{:.2f}", "pose"),
     ("trans_err_median", "median transl. error (deg)", "{:.2f}", "pose"),
     ("abs_rel", "depth abs-rel", "{:.3f}", "depth"),
@@ -942,6 +965,10 @@ def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
           f"{image_size[1]} x {image_size[0]} (the model's input)", flush=True)
     if len(scene) < 2:
         raise ValueError(f"--images {folder}: expected at least 2 images, found {len(scene)}")
+    if model.config.known_intrinsics:
+        raise ValueError(f"--ckpt: a NAS3R-I checkpoint (known_intrinsics) needs each view's "
+                         f"intrinsics, which --images {folder} has none of; evaluate it with "
+                         f"--data on a data set with cameras")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     images = scene.images.to(next(model.parameters()).device)  # (V, 3, H, W)
@@ -1018,6 +1045,9 @@ def parse_args(argv=None):
              "default: built with --gaps and --n-targets (data.make_eval_index)")
     add_flag(g, "--gaps", type=int, nargs="+", default=[5, 10, 15],
              help="frame gaps of the default index")
+    add_flag(g, "--n-context", type=int, help="context views per scene of the default index, "
+             "2 to 10: the first and last frames of the gap and the others between them "
+             "(default 2)")
     add_flag(g, "--llff-factor", type=int, help="LLFF: read images_N/ for this N (default: "
              "images/, else the smallest images_N/ that covers the model's input)")
     add_flag(g, "--n-targets", type=int, default=3, help="target views per scene of the default "
@@ -1044,16 +1074,22 @@ def parse_args(argv=None):
             p.error(f"--{name.replace('_', '-')}: expected >= {least}, got {value}")
     if any(g < 1 for g in args.gaps):
         p.error(f"--gaps: expected frame gaps >= 1, got {args.gaps}")
+    if args.n_context is not None and not 2 <= args.n_context <= 10:
+        p.error(f"--n-context: expected 2 to 10 context views, got {args.n_context}")
+    if args.n_context is not None and args.index:
+        p.error("--n-context: the --index file names its own context views; give one of them")
     return args
 
 
 def output_folder(args, ckpt_path, data_arg):
-    """Where this evaluation writes: --out, or RUN/eval/<what was evaluated>[-ba<steps>]."""
+    """Where this evaluation writes: --out, or RUN/eval/<what>[-<N>views][-ba<steps>]."""
     if args.out:
         return Path(args.out)
     what = (f"images-{Path(args.images).name}" if args.images
             else f"{Path(data_arg).name}-{args.split}" if data_arg != "procedural"
             else f"procedural-{args.split}")
+    if args.n_context and args.n_context != 2:
+        what += f"-{args.n_context}views"
     if args.bundle_adjust_steps:
         what += f"-ba{args.bundle_adjust_steps}"
     return Path(ckpt_path).parent / "eval" / _file_name(what)
@@ -1123,7 +1159,8 @@ def evaluation_data(args, ckpt, data_arg, image_size):
             train_set = source
             notes.append("pose prior from the evaluation scenes themselves (no training split)")
     index = (data.load_index(args.index) if args.index
-             else data.make_eval_index(source, tuple(args.gaps), args.n_targets))
+             else data.make_eval_index(source, tuple(args.gaps), args.n_targets,
+                                       n_context=args.n_context or 2))
     return source, pose_prior_from_dataset(train_set, index, args.prior_scenes), index, notes
 
 

@@ -30,9 +30,10 @@ tokens. Heads: DPT (Ranftl et al. 2021); 6D rotations (Zhou et al. 2019); 3DGS G
 al. 2023), pixel-aligned as in pixelSplat (Charatan et al. 2024).
 
 Choices made here, each explained where it is made: the field of view across the larger image
-side; Gaussian scales relative to the pixel footprint (gaussian_parameters); RoPE instead of
-DINOv2's position table; a lone CroCo context view cross-attends to itself (cross_view_mask); the
-mask in every cross-view attention, the camera head's included, so the invariance is exact.
+side; Gaussian scales relative to the pixel footprint in the CPU presets (the full ones keep the
+authors' world units; gaussian_parameters); RoPE instead of DINOv2's position table; a lone CroCo
+context view cross-attends to itself (cross_view_mask); the mask in every cross-view attention,
+the camera head's included, so the invariance is exact.
 model.eval() changes nothing beyond what it changes in any PyTorch model. What the paper does not
 have lives in beyond_paper.py. Sizes (count_params, count_gmacs, 2 views): "vggt" 1221.9 M and
 613.4 GMac (paper 1223.2 M, 607.65), "mast3r" 607.7 M and 394.0 GMac (613.47 M, 404.52).
@@ -160,13 +161,13 @@ PRESETS = {
         enc_registers=4, enc_layerscale=1.0, dec_dim=1024, dec_depth=24, dec_heads=16,
         n_registers=4, camera_depth=4, camera_heads=16, dpt_hooks=(4, 11, 17, 23),
         dpt_layer_dims=(256, 512, 1024, 1024), dpt_features=256, dpt_hidden=32,
-        point_head=True, sh_degree=4),
+        point_head=True, sh_degree=4, scale_activation="absolute"),
     # NAS3R-M (MASt3R): CroCo ViT-L/16 encoder, two ViT-B decoder stacks of 12 x 768
     "mast3r": NAS3RConfig(
         arch="croco", image_size=(256, 256), patch_size=16, enc_dim=1024, enc_depth=24,
         enc_heads=16, dec_dim=768, dec_depth=12, dec_heads=12, n_registers=0, dec_layerscale=None,
         qk_norm=False, dpt_hooks=(0, 6, 9, 12), dpt_layer_dims=(96, 192, 384, 768),
-        dpt_features=256, dpt_hidden=128, sh_degree=4),
+        dpt_features=256, dpt_hidden=128, sh_degree=4, scale_activation="absolute"),
 }
 
 # ----------------------------------------------------------------------------- transformer parts
@@ -455,8 +456,7 @@ class CrossDecoder(nn.Module):
 class ResidualConvUnit(nn.Module):
     def __init__(self, features):
         super().__init__()
-        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
-        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv1, self.conv2 = (nn.Conv2d(features, features, 3, padding=1) for _ in range(2))
 
     def forward(self, x):
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
@@ -523,9 +523,8 @@ class DPTHead(nn.Module):
         B, V, _, H, W = images.shape
         m1, m2, m3, m4 = self.reassemble(hooks, grid)
         x = self.fuse[0](m4, size=m3.shape[-2:])
-        x = self.fuse[1](x, m3, size=m2.shape[-2:])
-        x = self.fuse[2](x, m2, size=m1.shape[-2:])
-        x = self.fuse[3](x, m1)  # (B V, features, 8 h, 8 w)
+        for fuse, m, to in zip(self.fuse[1:], (m3, m2, m1), (m2.shape[-2:], m1.shape[-2:], None)):
+            x = fuse(x, m, size=to)  # coarse to fine, to (B V, features, 8 h, 8 w)
         up = lambda t: F.interpolate(t, size=(H, W), mode="bilinear", align_corners=True)
         branch = 0 if self.image_branch is None else self.image_branch(images.flatten(0, 1))
         if self.full_width:  # CroCo's Gaussian head: upsample, add the image features, then conv
@@ -619,11 +618,11 @@ def rotation_from_6d(x):
 
 class CameraMLPHead(nn.Module):
     """NAS3R-M camera head (after marepo's pose head): a view's pooled decoder tokens -> MLP
-    D -> D/2 -> D/4 -> [6D rotation (6), t (3), fov (1)] of a world-to-camera pose, starting at the
-    identity (6D [1, 0, 0, 0, 1, 0]) with fov = 2 atan(1/2). The official code has three output
-    layers (rotation, translation, fov); one 10-wide layer has the same weights."""
+    D -> D/2 -> D/4 -> [6D rotation (6), homogeneous t (4), fov (1)] of a world-to-camera pose,
+    starting at the identity (6D [1, 0, 0, 0, 1, 0]) with fov = 2 atan(1/2). The official code has
+    three output layers (rotation, translation, fov); one 11-wide layer has the same weights."""
 
-    n_out = 10
+    n_out = 11
 
     def __init__(self, c):
         super().__init__()
@@ -631,16 +630,18 @@ class CameraMLPHead(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(D, D // 2), nn.ReLU(),
                                  nn.Linear(D // 2, D // 4), nn.ReLU())
         self.out = nn.Linear(D // 4, self.n_out)
-        init_output(self.out, [1, 0, 0, 0, 1, 0, 0, 0, 0, IDENTITY_FOV])
+        init_output(self.out, [1, 0, 0, 0, 1, 0, 0, 0, 0, 0, IDENTITY_FOV])
 
     def forward(self, tokens, n_context=None, extra=None):
         """tokens (B, V, D) pooled per view (no cross-view mix: no n_context); extra as above."""
-        return self.out(self.mlp(tokens if extra is None else tokens + extra))  # (B, V, 10)
+        return self.out(self.mlp(tokens if extra is None else tokens + extra))  # (B, V, 11)
 
     @staticmethod
     def decode(encoding):
-        """(B, V, 10) -> w2c rotation (B, V, 3, 3), translation (B, V, 3), fov (B, V)."""
-        return rotation_from_6d(encoding[..., :6]), encoding[..., 6:9], encoding[..., 9]
+        """(B, V, 11) -> w2c rotation (B, V, 3, 3), translation (B, V, 3), fov (B, V); t = xyz / h,
+        h = softplus_beta(w) + 1/4 <= 100, 1 at w = 0 (marepo's and the authors' homogeneous t)."""
+        h = (F.softplus(encoding[..., 9:10], beta=math.log(2) / 0.75) + 0.25).clamp(max=100.0)
+        return rotation_from_6d(encoding[..., :6]), encoding[..., 6:9] / h, encoding[..., 10]
 
 
 # ----------------------------------------------------------------------------- geometry, Gaussians
@@ -716,14 +717,13 @@ def gaussian_parameters(raw, depth, K, images, c):
     raw = raw.movedim(2, -1)  # (B, Vc, H, W, C)
     opacity, scale, rotation, sh = raw.split([1, 3, 4, raw.shape[-1] - 8], dim=-1)
     if c.scale_activation == "relative":
-        # pixelSplat-style, in pixel footprints (depth / focal): self-supervision leaves the
-        # scene's scale free (depths and translations grow together) and a relative scale
-        # follows it, so a render costs the same at any scale; world units do not.
-        # softplus(x + ln(e - 1)) = 1 at x = 0: the head starts at one footprint.
+        # pixelSplat-style, in pixel footprints (depth / focal), the CPU presets': self-supervision
+        # leaves the scene's scale free (depths and translations grow together) and a relative
+        # scale follows it at any scale. softplus(x + ln(e - 1)) = 1 at x = 0: one footprint.
         focal = (K[..., 0, 0] + K[..., 1, 1])[:, :, None, None] / 2  # (B, Vc, 1, 1)
         footprint = depth.abs().clamp(min=1e-6) / focal  # (B, Vc, H, W)
         scales = footprint[..., None] * F.softplus(scale + math.log(math.e - 1))
-    else:  # the official code: 0.001 softplus(x) world units, capped at 0.3
+    else:  # the official code (the full presets): 0.001 softplus(x) world units, capped at 0.3
         scales = (0.001 * F.softplus(scale)).clamp(max=0.3)
     sh = sh.unflatten(-1, (-1, 3)) * sh_damping(c.sh_degree, sh)  # (B, Vc, H, W, M, 3)
     if c.pixel_colour:  # start from the pixel's own colour: RGB -> DC, inverse of SH_C0 dc + 0.5

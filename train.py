@@ -64,6 +64,9 @@ class TrainConfig:
     # data
     data: str = "procedural"         # "procedural", or a pixelSplat chunk root (train/, test/)
     scene_kind: str = "room"         # procedural scenes: "room", "turntable" or "mixed"
+    train_scenes: str = "walks"      # procedural training scenes (data.SCENE_CONFIGS): "walks" as
+    #                                  the test rooms, or "well_posed" (wide views, near objects,
+    #                                  pure turns and steps); validation and test stay walks
     n_context: int = 2               # context views per sample (paper: 2; up to 10)
     n_target: int = 1                # target views per sample
     curriculum: str = "procedural"   # frame-gap curriculum (data.CURRICULA) or "none": final gaps
@@ -91,6 +94,8 @@ class TrainConfig:
     #                                  table): add the point-map and pose terms of supervised_loss
     init: str = ""                   # start from this checkpoint's weights (e.g. a self-supervised
     #                                  run); optimiser and schedule start afresh
+    warp_weight: float = 0.0         # beyond the paper: weight of an inverse-warp photometric
+    #                                  term beside the splatting loss (inverse_warp_loss)
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -108,7 +113,7 @@ class TrainConfig:
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr")
         at_least_zero = ("ramp_steps", "stop_step", "max_minutes", "warmup_steps", "val_every",
-                         "lpips_weight", "weight_decay", "threads")
+                         "lpips_weight", "weight_decay", "threads", "warp_weight")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
@@ -120,7 +125,9 @@ class TrainConfig:
                    ("grad_clip", self.grad_clip > 0, "> 0"),
                    ("grad_skip", self.grad_skip > 0, "> 0"),
                    ("scene_kind", self.scene_kind in ("room", "turntable", "mixed"),
-                    "one of room, turntable, mixed")]
+                    "one of room, turntable, mixed"),
+                   ("train_scenes", self.train_scenes in data.SCENE_CONFIGS,
+                    f"one of {', '.join(data.SCENE_CONFIGS)}")]
         for name, ok, expected in checks:
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')}: expected {expected}, "
@@ -519,6 +526,9 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
         out = beyond_paper.with_truth(out, batch, cfg.oracle)
     rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
+    if cfg.warp_weight:  # beyond the paper: the inverse-warp term beside the splatting loss
+        loss = loss + cfg.warp_weight * beyond_paper.inverse_warp_loss(out, batch.images,
+                                                                      batch.n_context)
     if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
         terms = supervised_loss(out, batch)
         loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
@@ -582,7 +592,8 @@ def make_sampler(cfg):
 def make_datasets(cfg, image_size):
     """The training source: procedural scenes or a folder of pixelSplat chunks."""
     if cfg.data == "procedural":
-        return data.ProceduralDataset("train", kind=cfg.scene_kind, image_size=image_size)
+        return data.ProceduralDataset("train", kind=cfg.scene_kind, image_size=image_size,
+                                      config=data.SCENE_CONFIGS[cfg.train_scenes])
     root = Path(cfg.data)
     if not (root / "train").is_dir():
         raise FileNotFoundError(f"--data {root}: expected a folder of pixelSplat chunks "

@@ -194,6 +194,37 @@ def test_depth_range_suits_the_model(kind):
     assert torch.allclose(scaled.scene(0, [0]).images, ds.scene(0, [0]).images, atol=1e-3)
 
 
+
+def test_pure_motion_paths_only_turn_or_only_step():
+    """pure_motion 1: every room path either turns on the spot (every centre at the origin) or
+    steps without turning (every rotation view 0's, the centres moving); both kinds occur."""
+    cfg = data.ProceduralConfig(pure_motion=1.0)
+    kinds = []
+    for i in range(16):
+        c2w = data.ProceduralDataset(kind="room", config=cfg).spec(i).c2w  # (F, 4, 4)
+        R, centres = c2w[:, :3, :3], c2w[:, :3, 3]
+        turns = bool(centres.abs().max() < 1e-6)
+        steps = bool((R - R[:1]).abs().max() < 1e-6 and centres[-1].norm() > 0.5)
+        assert turns != steps, i
+        kinds.append(turns)
+    assert 0 < sum(kinds) < len(kinds)
+    walks = data.ProceduralDataset(kind="room").spec(0).c2w         # the default: neither
+    assert walks[:, :3, 3].abs().max() > 0.1
+    assert (walks[:, :3, :3] - walks[:1, :3, :3]).abs().max() > 0.01
+
+
+def test_well_posed_scenes_are_wider_and_nearer_than_walks():
+    """The "well_posed" training scenes: FOV 75-100 degrees and nearer surfaces than the walks;
+    both share the generator, and the walks are ProceduralConfig()'s."""
+    assert data.SCENE_CONFIGS["walks"] == data.ProceduralConfig()
+    wide = data.ProceduralDataset(kind="room", image_size=(16, 16),
+                                  config=data.SCENE_CONFIGS["well_posed"])
+    walks = data.ProceduralDataset(kind="room", image_size=(16, 16))
+    assert all(75 <= math.degrees(wide.spec(i).fov) <= 100 for i in range(8))
+    near = lambda ds: torch.stack([ds.scene(i, [0]).depth.median() for i in range(8)]).median()
+    assert near(wide) < 0.8 * near(walks)
+
+
 # ----------------------------------------------------------------------------- geometry helpers
 
 def test_resize_crop_matches_a_render_at_the_adjusted_intrinsics():

@@ -554,6 +554,88 @@ def test_cli_val_split_and_the_bundle_adjustment_measure(checkpoint, tmp_path, c
         ev.main(args[:-2] + ["--split", "train", "--out", str(tmp_path / "x")])
 
 
+
+def test_pair_pose_errors_score_every_pair_of_views():
+    """Three views with only view 1 turned by 7 degrees: pairs (0, 1) and (1, 2) are 7 degrees
+    off, (0, 2) exact; each pair equals pose_errors of those two views."""
+    gen = torch.Generator().manual_seed(3)
+    gt = random_rigid(gen, 3)  # (3, 4, 4)
+    pred = gt.clone()
+    turn = torch.eye(4, dtype=gt.dtype)
+    turn[:3, :3] = axis_angle([0.0, 1.0, 0.0], 7.0)
+    pred[1] = pred[1] @ turn
+    errors = ev.pair_pose_errors(pred, gt)
+    assert errors.shape == (3,)
+    assert errors[0].item() == pytest.approx(7.0, abs=1e-6)
+    assert errors[1].item() == pytest.approx(0.0, abs=1e-5)
+    assert errors[2].item() == pytest.approx(7.0, abs=1e-6)
+    assert errors[2] == ev.pose_errors(pred[[1, 2]], gt[[1, 2]])["pose"]
+
+
+def test_many_view_index_and_all_pairs_auc(checkpoint, tmp_path, capsys):
+    """--n-context 4: every entry has 4 sorted context frames, the outer two the gap apart, the
+    targets strictly between and no frame twice; the table adds the AUC over all 6 pairs per
+    scene, computed from the scenes' pair errors; two views print no such row; --n-context 11
+    and --n-context with --index are refused by name."""
+    test = data.ProceduralDataset("test", kind="room", image_size=(32, 32), n_scenes=3)
+    index = data.make_eval_index(test, gaps=(8,), n_targets=2, n_context=4)
+    for entry in index.values():
+        frames = entry["context"] + entry["target"]
+        assert len(entry["context"]) == 4 and entry["context"] == sorted(entry["context"])
+        assert entry["context"][-1] - entry["context"][0] == 8 == entry["gap"]
+        assert len(set(frames)) == 6
+        assert all(entry["context"][0] < t < entry["context"][-1] for t in entry["target"])
+    args = ["--ckpt", str(checkpoint), "--n-scenes", "3", "--gaps", "8", "--n-targets", "1",
+            "--prior-scenes", "6", "--n-figures", "0"]
+    ev.main(args + ["--n-context", "4", "--out", str(tmp_path / "four")])
+    assert "pose AUC@20, all pairs" in capsys.readouterr().out
+    m = json.loads((tmp_path / "four" / "metrics.json").read_text())
+    pairs = [e for r in m["scenes"] for e in r["network"]["pair_pose"]]
+    assert len(pairs) == 3 * 6 and len(m["scenes"][0]["frames"]) == 5
+    assert m["network"]["pairs_auc@20"] == pytest.approx(ev.pose_auc(pairs)[2])
+    assert m["baseline"]["pairs_auc@20"] is not None
+    ev.main(args + ["--out", str(tmp_path / "two")])
+    assert "pose AUC@20, all pairs" not in capsys.readouterr().out
+    for bad, message in ((["--n-context", "11"], "--n-context: expected 2 to 10"),
+                         (["--n-context", "3", "--index", "x.json"], "--n-context: the --index")):
+        with pytest.raises(SystemExit):
+            ev.main(args + bad)
+        assert message in capsys.readouterr().err
+
+
+
+def test_nas3r_i_end_to_end(tmp_path, capsys):
+    """NAS3R-I: train.py --known-intrinsics true trains with the data's K, eval.py evaluates with
+    it; the output focal is the given one, a different K changes the depth, and a folder of
+    photos (no intrinsics) is refused by name."""
+    micro = ["--correlation-radius", "0", "--context-baseline", "0", "--image-size", "32,32",
+             "--enc-dim", "32", "--enc-heads", "2", "--enc-depth", "1", "--dec-dim", "32",
+             "--dec-heads", "2", "--dpt-hooks", "0,1,1,1", "--batch-size", "2",
+             "--val-every", "0", "--threads", "1"]
+    run = tmp_path / "run"
+    train.main(micro + ["--out-dir", str(run), "--max-steps", "2", "--known-intrinsics", "true"])
+    ev.main(["--ckpt", str(run / "ckpt.pt"), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
+             "--prior-scenes", "6", "--n-figures", "0", "--out", str(tmp_path / "eval")])
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert math.isfinite(metrics["network"]["psnr"]) and metrics["n_scenes"] == 2
+    model, _ = ev.load_checkpoint(run / "ckpt.pt", torch.device("cpu"))
+    assert model.config.known_intrinsics
+    rooms = data.ProceduralDataset("test", kind="room", image_size=(32, 32))
+    batch = data.make_batch([rooms.scene(0, [0, 4, 2])], 2)
+    with torch.no_grad():
+        out, _ = ev.run_model(model, batch.images, 2, batch.K)
+        wide_K = batch.K * torch.tensor([0.7, 0.7, 1.0])[:, None]  # a wider field of view
+        wider, _ = ev.run_model(model, batch.images, 2, wide_K)
+    assert torch.equal(out.K, batch.K) and (out.depth - wider.depth).abs().max() > 0
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i in range(2):
+        iio.imwrite(photos / f"{i}.png", (batch.images[0, i].permute(1, 2, 0) * 255).byte().numpy())
+    with pytest.raises(ValueError, match="--ckpt: a NAS3R-I checkpoint"):
+        ev.main(["--ckpt", str(run / "ckpt.pt"), "--images", str(photos), "--out",
+                 str(tmp_path / "mine")])
+
+
 def test_each_evaluation_writes_a_folder_of_its_own(checkpoint, tmp_path, capsys):
     """Without --out an evaluation writes RUN/eval/<what was evaluated>, and a second run into
     the same folder is refused unless --overwrite true."""

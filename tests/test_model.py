@@ -465,6 +465,32 @@ def test_gradients_reach_every_parameter_and_the_cameras():
     assert model.camera_head.mlp.fc2.weight.grad.abs().max() > 0  # the pose can learn
 
 
+
+def test_mast3r_head_translation_is_homogeneous():
+    """CameraMLPHead.decode: t = xyz / h with h = log(1 + exp(beta w)) / beta + 1/4, beta =
+    ln 2 / 0.75 (written out here), so h = 1 at w = 0 (the identity start keeps t = xyz), h falls
+    to 1/4 for w -> -inf (t at most 4x) and stops at 100; the 6D rotation and fov pass through."""
+    from nas3r import CameraMLPHead
+    w = torch.tensor([0.0, -50.0, 3.0, 1e4], dtype=torch.float64)
+    enc = torch.zeros(4, 11, dtype=torch.float64)
+    enc[:, 0], enc[:, 4] = 1.0, 1.0  # the identity in 6D
+    enc[:, 6:9] = torch.tensor([0.3, -0.6, 1.2], dtype=torch.float64)
+    enc[:, 9], enc[:, 10] = w, 0.9
+    R, t, fov = CameraMLPHead.decode(enc)
+    beta = math.log(2) / 0.75
+    h = [math.log1p(math.exp(beta * x)) / beta + 0.25 if x < 100 else 100.0 for x in w.tolist()]
+    assert h[0] == pytest.approx(1.0) and h[1] == pytest.approx(0.25)
+    assert torch.allclose(t, enc[:, 6:9] / torch.tensor(h, dtype=torch.float64)[:, None])
+    assert torch.allclose(R, torch.eye(3, dtype=torch.float64).expand(4, 3, 3))
+    assert torch.equal(fov, enc[:, 10])
+
+
+def test_full_presets_use_the_authors_gaussian_scales():
+    """The full presets keep the official code's 0.001 softplus(x) world-unit scales capped at
+    0.3; the CPU presets scale with the pixel footprint."""
+    assert [PRESETS[p].scale_activation for p in ("vggt", "mast3r")] == ["absolute"] * 2
+    assert [PRESETS[p].scale_activation for p in ("tiny", "small")] == ["relative"] * 2
+
 # ----------------------------------------------------------------------------- size and cost
 
 @pytest.mark.parametrize("preset,params,gmacs", [("vggt", 1223.2e6, 607.65),

@@ -70,7 +70,11 @@ def check_training(nb, text):
     assert re.search(r"^metric\s+network\s+bundle adjustment\s+baseline", text, re.M), text[-2000:]
     assert "bundle adjustment: a test-time tool beyond the paper" in text
     assert re.search(r"^the network alone: PSNR [\d.]+ dB \(copy [\d.]+\)", text, re.M)
-    assert n_images(nb) >= 4  # curves, render strips, depth, cameras
+    # before and after training: the network's own yaw and depth against the truth
+    for name in ("before", "after"):
+        assert re.search(rf"^{name} training: median \|yaw error\| [\d.]+ deg \(the identity's "
+                         rf"[\d.]+\), median depth correlation -?[\d.]+$", text, re.M), text[-2000:]
+    assert n_images(nb) >= 6  # curves, render strips, depth, cameras, before / after (2)
     # the full-scale preset is configured and counted without allocating its weights
     assert re.search(r"NAS3R \(vggt\) at \(224, 224\): [\d.]+ M parameters", text), text[-2000:]
 
