@@ -13,8 +13,6 @@ unless asked for, and every number it changes is reported beside the network's o
    - a fixed context baseline (normalise_baseline): the photometric loss cannot tell a scene from
      its scaled copy, and without a fixed scale the tiny model shrank translations and depth
      together onto the depth range's near bound.
-   - an inverse-warp photometric term (inverse_warp_loss, train.py --warp-weight): the
-     context pixels, lifted, sampled in every other view, beside the paper's splatting loss.
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -195,38 +193,6 @@ class TinyScaleNAS3R(nas3r.NAS3R):
         return c2w, K
 
 
-
-def inverse_warp_loss(out, images, n_context):
-    """An inverse-warp photometric term beside the splatting loss (SfMLearner, Zhou et al. 2017;
-    Monodepth2, Godard et al. 2019): each context view's lifted pixels X (out.means) projected
-    into every other view v with v's predicted camera, v's image sampled there (bilinear) and
-    compared with the context pixel's own colour (L1). Per pixel the best view counts
-    (Monodepth2's minimum, for occlusions); pixels that land behind a camera or outside every
-    other image are left out. It reaches the depth and every camera through a dense, sampled
-    image gradient, where the splatting loss reaches them through the Gaussians' footprints.
-    out: NAS3ROutput; images (B, V, 3, H, W) -> 0-dim tensor."""
-    B, V, _, H, W = images.shape
-    points = out.means.view(B, n_context, H, W, 3)  # in view 0's frame
-    w2c = invert_rigid(out.c2w)  # (B, V, 4, 4)
-    errors = []
-    for c in range(n_context):
-        per_view = []
-        for v in [u for u in range(V) if u != c]:
-            cam = torch.einsum("bij,bhwj->bhwi", w2c[:, v, :3, :3], points[:, c]) \
-                + w2c[:, v, None, None, :3, 3]  # (B, H, W, 3) in camera v
-            z = cam[..., 2]
-            K = out.K[:, v, None, None]  # (B, 1, 1, 3, 3)
-            u_ = K[..., 0, 0] * cam[..., 0] / z.clamp_min(1e-3) + K[..., 0, 2]  # pixels
-            v_ = K[..., 1, 1] * cam[..., 1] / z.clamp_min(1e-3) + K[..., 1, 2]
-            grid = torch.stack([2 * u_ / W - 1, 2 * v_ / H - 1], -1)  # (B, H, W, 2)
-            seen = (z > 1e-3) & (grid.abs() < 1).all(-1)  # (B, H, W)
-            warped = F.grid_sample(images[:, v], grid, align_corners=False)  # (B, 3, H, W)
-            error = (warped - images[:, c]).abs().mean(1)  # (B, H, W)
-            per_view.append(torch.where(seen, error, torch.full_like(error, float("inf"))))
-        best = torch.stack(per_view).amin(0)  # (B, H, W)
-        errors.append(best[torch.isfinite(best)])
-    errors = torch.cat(errors)
-    return errors.mean() if errors.numel() else images.new_zeros(())
 
 # ----------------------------------------------------------------------------- a diagnostic
 

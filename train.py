@@ -94,8 +94,6 @@ class TrainConfig:
     #                                  table): add the point-map and pose terms of supervised_loss
     init: str = ""                   # start from this checkpoint's weights (e.g. a self-supervised
     #                                  run); optimiser and schedule start afresh
-    warp_weight: float = 0.0         # beyond the paper: weight of an inverse-warp photometric
-    #                                  term beside the splatting loss (inverse_warp_loss)
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -113,7 +111,7 @@ class TrainConfig:
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr")
         at_least_zero = ("ramp_steps", "stop_step", "max_minutes", "warmup_steps", "val_every",
-                         "lpips_weight", "weight_decay", "threads", "warp_weight")
+                         "lpips_weight", "weight_decay", "threads")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
@@ -526,9 +524,6 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
         out = beyond_paper.with_truth(out, batch, cfg.oracle)
     rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
-    if cfg.warp_weight:  # beyond the paper: the inverse-warp term beside the splatting loss
-        loss = loss + cfg.warp_weight * beyond_paper.inverse_warp_loss(out, batch.images,
-                                                                      batch.n_context)
     if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
         terms = supervised_loss(out, batch)
         loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))

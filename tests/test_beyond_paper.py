@@ -293,39 +293,3 @@ def test_with_truth_replaces_one_half_and_relifts_the_centres():
                                                   out.c2w[:, :2]).flatten(1, 3))
     with pytest.raises(ValueError, match="--oracle"):
         bp.with_truth(out, batch, "poses")
-
-
-# ----------------------------------------------------------------------------- inverse warp
-
-def warp_output(c2w, depth, K):
-    """A NAS3ROutput holding only what inverse_warp_loss reads: cameras and lifted centres."""
-    from nas3r import NAS3ROutput, lift_depth
-    n = depth.shape[1]
-    zero = torch.zeros(1)
-    return NAS3ROutput(c2w=c2w, K=K, depth=depth, means=lift_depth(depth, K[:, :n],
-                                                                   c2w[:, :n]).flatten(1, 3),
-                       quats=zero, scales=zero, opacities=zero, sh=zero)
-
-
-def test_inverse_warp_is_zero_for_a_copy_and_least_at_the_true_pose():
-    """Two copies of one image with one camera: every pixel samples itself, the term is 0. A
-    procedural room pair with its true depth and cameras: the term grows with a yaw error of
-    view 1 (1, 2, 4 degrees), and its gradient on that yaw points back to the truth."""
-    x, K, truth = room_pair(0, gap=5)
-    copy = x[:, :1].expand(-1, 2, -1, -1, -1)
-    eye = torch.eye(4).expand(1, 2, 4, 4)
-    depth = torch.full((1, 2, 64, 64), 3.0)
-    assert bp.inverse_warp_loss(warp_output(eye, depth, K), copy, 2).item() < 1e-6
-    scene = data.ProceduralDataset("val", kind="room").scene(0, [0, 5])
-    true_depth = scene.depth[None]  # (1, 2, H, W) in the scene's own scale
-    c2w = (torch.linalg.inv(scene.c2w[:1]) @ scene.c2w)[None]
-    losses = [bp.inverse_warp_loss(warp_output(turned(c2w, deg, 0.0), true_depth, K), x, 2)
-              for deg in (0.0, 1.0, 2.0, 4.0)]
-    assert all(a < b for a, b in zip(losses, losses[1:])), losses
-    yaw = torch.tensor(2.0, requires_grad=True)
-    q = torch.stack([torch.cos(torch.deg2rad(yaw) / 2), torch.zeros(()),
-                     torch.sin(torch.deg2rad(yaw) / 2), torch.zeros(())])
-    moved = c2w.clone()
-    moved[:, 1, :3, :3] = c2w[:, 1, :3, :3] @ render.quat_to_rotmat(q)
-    bp.inverse_warp_loss(warp_output(moved, true_depth, K), x, 2).backward()
-    assert yaw.grad > 0

@@ -365,32 +365,15 @@ def test_init_starts_from_a_checkpoint_of_the_same_model(tmp_path):
                             "--init", str(tmp_path / "a" / "ckpt.pt"), "--dec_depth", "3"])
 
 
-def test_warp_weight_adds_the_inverse_warp_term_and_train_scenes_picks_the_generator(tmp_path):
-    """--warp-weight w adds w beyond_paper.inverse_warp_loss to the step's loss (the same batch
-    and weights with w = 0 and w = 2 differ by twice the term); --train-scenes well_posed trains
-    on data.SCENE_CONFIGS["well_posed"]; bad values are refused by name."""
-    cfg, model_cfg = micro_run(tmp_path, "--n_context", "2")
-    rooms = data.ProceduralDataset("train", kind="room", image_size=(32, 32))
-    batch = data.make_batch([rooms.scene(i, [0, 6, 3]) for i in range(2)], 2)
-    losses = []
-    for weight in (0.0, 2.0):
-        torch.manual_seed(0)
-        model = nas3r.NAS3R(model_cfg)
-        optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
-        run = dataclasses.replace(cfg, warp_weight=weight)
-        losses.append(train.train_step(model, optimizer, batch, None, run, 0)["loss"])
-    torch.manual_seed(0)
-    with torch.no_grad():
-        term = beyond_paper.inverse_warp_loss(nas3r.NAS3R(model_cfg)(batch.images, 2),
-                                              batch.images, 2)
-    assert losses[1] - losses[0] == pytest.approx(2 * term.item(), rel=1e-4)
-    assert term.item() > 0
+def test_train_scenes_picks_the_generator(tmp_path):
+    """--train-scenes well_posed trains on data.SCENE_CONFIGS["well_posed"], the default on the
+    walks of the test rooms (ProceduralConfig()); another name is refused by name."""
+    cfg, _ = micro_run(tmp_path)
     well_posed = train.make_datasets(dataclasses.replace(cfg, train_scenes="well_posed"), (32, 32))
     assert well_posed.config == data.SCENE_CONFIGS["well_posed"]
     assert train.make_datasets(cfg, (32, 32)).config == data.ProceduralConfig()
-    for name, value in (("warp_weight", -1.0), ("train_scenes", "rooms")):
-        with pytest.raises(ValueError, match=f"--{name.replace('_', '-')}"):
-            dataclasses.replace(cfg, **{name: value})
+    with pytest.raises(ValueError, match="--train-scenes"):
+        dataclasses.replace(cfg, train_scenes="rooms")
 
 
 def test_five_context_views_train(tmp_path):
