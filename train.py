@@ -667,14 +667,14 @@ def unwrap(model):
 # ----------------------------------------------------------------------------- pictures
 
 def save_curves(history, path):
-    """Training loss and PSNR; validation PSNR, pose AUC@20 and rotation error of the network
-    alone beside their baselines (PNG). Drawn on a bare matplotlib Figure, so a notebook's
-    plotting backend is left alone."""
+    """Training loss and PSNR; validation PSNR, pose AUC@20 and rotation error, and depth
+    correlation and abs-rel of the network alone, beside their baselines (PNG). Drawn on a bare
+    matplotlib Figure, so a notebook's plotting backend is left alone."""
     from matplotlib.figure import Figure
     train = [h for h in history if "loss" in h]
     val = [h for h in history if "val" in h]
-    fig = Figure(figsize=(15, 4.2))
-    axes = fig.subplots(1, 3)
+    fig = Figure(figsize=(19, 4.2))
+    axes = fig.subplots(1, 4)
     axes[0].semilogy([h["step"] for h in train], [h["loss"] for h in train])
     axes[0].set(title="training loss", xlabel="step")
     axes[1].plot([h["step"] for h in train], [h["psnr"] for h in train], label="train targets")
@@ -682,7 +682,10 @@ def save_curves(history, path):
                   ("psnr_baseline", "copy nearest context", "--")),
               2: (("auc@20", "network AUC@20", "o-"),
                   ("auc@20_baseline", "pose prior AUC@20", "--"),
-                  ("rot_err", "median rot. err (deg)", "s-"))}
+                  ("rot_err", "median rot. err (deg)", "s-")),
+              3: (("depth_corr", "network depth corr.", "o-"),
+                  ("abs_rel", "network abs-rel", "s-"),
+                  ("abs_rel_baseline", "constant depth abs-rel", "--"))}
     for i, rows in curves.items():
         for key, label, style in rows:
             points = [(h["step"], h["val"][key]) for h in val if h["val"].get(key) is not None]
@@ -692,6 +695,7 @@ def save_curves(history, path):
             axes[i].legend()
     axes[1].set(title="target PSNR (dB)", xlabel="step")
     axes[2].set(title="validation pose, the network alone", xlabel="step")
+    axes[3].set(title="validation depth, the network alone", xlabel="step")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
 
