@@ -193,7 +193,6 @@ class TinyScaleNAS3R(nas3r.NAS3R):
         return c2w, K
 
 
-
 # ----------------------------------------------------------------------------- a diagnostic
 
 ORACLE_PARTS = ("cameras", "depth")

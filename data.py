@@ -484,7 +484,6 @@ class ProceduralConfig:
     backdrop: tuple = (5.5, 8.0)          # half-size of the room around the turntable
 
 
-
 # Procedural training scenes by name (train.py --train-scenes). "walks" are the test rooms' own
 # distribution. "well_posed" is for learning pose at 64 px: a wide view (at 90 degrees what tells
 # a yaw from a sideways step is as large as the motion itself, at 60 about a third), near objects
@@ -496,6 +495,7 @@ SCENE_CONFIGS = {
                                    room_objects=(5, 8), object_distance=(1.0, 3.0),
                                    clearance=0.8, pure_motion=0.3),
 }
+
 
 def _random_material(rng, frequency):
     """Texture parameters of one material: a pattern, a contrasting palette, a scale."""
@@ -921,8 +921,7 @@ def make_eval_index(dataset, gaps=(5, 10, 15), n_targets=3, seed=0, n_context=2)
     evaluation can bin by it; scene k gets gaps[k % len(gaps)]. n_context views: the first and
     last frames of the gap and the others uniform between them (the paper's protocol for 5 and 10
     views), no frame used twice (ViewSampler); the gap grows where it leaves too little room.
-    Scenes too short get None
-    (null: skipped, as in the real files). Evaluate an entry with
+    Scenes too short get None (null: skipped, as in the real files). Evaluate an entry with
     make_batch([dataset.scene(dataset.find(name), e["context"] + e["target"])], len(e["context"])).
     """
     if len(dataset) > 100_000:
