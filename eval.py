@@ -216,11 +216,12 @@ def mean_translation_direction(c2w):
     return F.normalize(F.normalize(t, dim=-1).mean(0), dim=0)
 
 
-def prior_c2w(direction, like):
-    """The pose prior as a two-view trajectory: view 0 at the identity, the last view with
-    identity rotation translated along `direction` (3,). Returns (2, 4, 4) like `like`."""
-    c2w = torch.eye(4, dtype=like.dtype, device=like.device).repeat(2, 1, 1)  # (2, 4, 4)
-    c2w[1, :3, 3] = direction.to(like)
+def prior_c2w(direction, like, n_views=2):
+    """The pose prior as a trajectory: every view with identity rotation, view k translated by
+    k `direction` (3,), so every pair i < j has the prior's relative pose (the identity and that
+    direction). Returns (n_views, 4, 4) like `like`."""
+    c2w = torch.eye(4, dtype=like.dtype, device=like.device).repeat(n_views, 1, 1)
+    c2w[:, :3, 3] = torch.arange(n_views).to(like)[:, None] * direction.to(like)  # (n_views, 3)
     return c2w
 
 
@@ -748,9 +749,7 @@ def baseline_scores(entry, batch, lpips, pose_prior):
         gt = batch.c2w[0, :nc]  # (Vc, 4, 4)
         prior = pose_errors(prior_c2w(pose_prior, gt), gt[[0, -1]])
         scores.update({k: v.item() for k, v in prior.items()})
-        pairs = [[i, j] for i in range(nc) for j in range(i + 1, nc)]  # the prior for each pair
-        scores["pair_pose"] = [pose_errors(prior_c2w(pose_prior, gt), gt[p])["pose"].item()
-                               for p in pairs]
+        scores["pair_pose"] = pair_pose_errors(prior_c2w(pose_prior, gt, nc), gt).tolist()
     if batch.depth is not None:
         gt = batch.depth[0, :nc]
         abs_rel, tau = depth_metrics(torch.ones_like(gt), gt)

@@ -485,11 +485,30 @@ def test_mast3r_head_translation_is_homogeneous():
     assert torch.equal(fov, enc[:, 10])
 
 
-def test_full_presets_use_the_authors_gaussian_scales():
-    """The full presets keep the official code's 0.001 softplus(x) world-unit scales capped at
-    0.3; the CPU presets scale with the pixel footprint."""
-    assert [PRESETS[p].scale_activation for p in ("vggt", "mast3r")] == ["absolute"] * 2
-    assert [PRESETS[p].scale_activation for p in ("tiny", "small")] == ["relative"] * 2
+@pytest.mark.parametrize("preset", ["vggt", "mast3r"])
+def test_full_presets_use_the_authors_gaussian_scales(preset):
+    """The full presets' Gaussian scales are the official code's 0.001 softplus(x) world units
+    capped at 0.3, whatever the depth and focal (written out here); the CPU presets' follow the
+    pixel footprint instead, so they double with the depth."""
+    from nas3r import gaussian_parameters
+    M = (PRESETS[preset].sh_degree + 1) ** 2
+    raw = torch.zeros(1, 2, 8 + 3 * M, 4, 4)
+    raw[:, :, 1:4] = torch.linspace(-3, 400, 2 * 3 * 16).view(1, 2, 3, 4, 4)  # up to the cap
+    depth, K = torch.full((1, 2, 4, 4), 7.0), render.intrinsics(*[torch.full((1, 2), v)
+                                                                  for v in (50.0, 50.0, 2.0, 2.0)])
+    rgb = torch.rand(1, 2, 3, 4, 4)
+    _, scales, _, _ = gaussian_parameters(raw, depth, K, rgb, PRESETS[preset])
+    x = raw[:, :, 1:4]
+    softplus = torch.log1p(torch.exp(-x.abs())) + x.clamp(min=0)  # log(1 + e^x), no overflow
+    expected = (0.001 * softplus).clamp(max=0.3).movedim(2, -1)
+    assert torch.allclose(scales, expected) and scales.max() == pytest.approx(0.3)
+    _, doubled, _, _ = gaussian_parameters(raw, 2 * depth, K, rgb, PRESETS[preset])
+    assert torch.equal(doubled, scales)
+    cpu = PRESETS["small"]
+    raw_cpu = raw[:, :, :8 + 3 * (cpu.sh_degree + 1) ** 2].clamp(max=20)  # softplus stays finite
+    _, a, _, _ = gaussian_parameters(raw_cpu, depth, K, rgb, cpu)
+    _, b, _, _ = gaussian_parameters(raw_cpu, 2 * depth, K, rgb, cpu)
+    assert torch.allclose(b, 2 * a)
 
 # ----------------------------------------------------------------------------- size and cost
 
