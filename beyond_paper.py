@@ -10,9 +10,6 @@ unless asked for, and every number it changes is reported beside the network's o
      per image quarter (correlation_summary), to the camera head's normalised tokens. At 64 px
      the tiny camera tokens alone learnt no pose, even with the true poses as labels; matching
      costs are what classical flow and pose networks feed their regressors;
-   - an early-fusion pose encoder (pair_cnn, pair_features; a screen, see EXPERIMENTS.md 7.6):
-     SfMLearner's pose network in small reads each view stacked with view 0, its features added
-     to the camera head's normalised tokens;
    - a fixed context baseline (normalise_baseline): the photometric loss cannot tell a scene from
      its scaled copy, and without a fixed scale the tiny model shrank translations and depth
      together onto the depth range's near bound.
@@ -47,7 +44,6 @@ class TinyScaleConfig:
     correlation_radius: int = 0      # > 0: cost-volume tokens, shifts up to this many pixels
     correlation_symmetric: bool = False  # view 0's cost volume against view 1 instead of itself
     context_baseline: float = 0.0    # > 0: the context views' mean distance from view 0 is this
-    pair_encoder: int = 0            # > 0: an early-fusion CNN of this base width feeds the cameras
 
     def __post_init__(self):
         if self.correlation_radius < 0:
@@ -56,12 +52,10 @@ class TinyScaleConfig:
             raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
         if self.correlation_symmetric and not self.correlation_radius:
             raise ValueError("correlation_symmetric: needs correlation_radius > 0")
-        if self.pair_encoder < 0 or self.pair_encoder % 8:
-            raise ValueError(f"pair_encoder: expected 0 or a multiple of 8, got {self.pair_encoder}")
 
     @property
     def active(self):
-        return self.correlation_radius > 0 or self.context_baseline > 0 or self.pair_encoder > 0
+        return self.correlation_radius > 0 or self.context_baseline > 0
 
 
 def build_model(config, tiny=None):
@@ -137,18 +131,6 @@ def correlation_summary(cost, grid, radius, temperature=0.02):
     return torch.cat([quarters.flatten(1), expected.flatten(1)], -1).unflatten(0, (B, V))
 
 
-def pair_cnn(width):
-    """The early-fusion pose network of SfMLearner (Zhou et al. 2017) and Monodepth2, in small:
-    a view stacked with its partner, six convolutions (five of stride 2), GroupNorm and ReLU.
-    (N, 6, H, W) -> (N, 8 width, H / 32, W / 32)."""
-    layers, c_in = [], 6
-    for c_out, k, stride in [(width, 7, 2), (2 * width, 5, 2), (4 * width, 3, 2),
-                             (4 * width, 3, 1), (8 * width, 3, 2), (8 * width, 3, 2)]:
-        layers += [nn.Conv2d(c_in, c_out, k, stride, k // 2), nn.GroupNorm(8, c_out), nn.ReLU()]
-        c_in = c_out
-    return nn.Sequential(*layers)
-
-
 def normalise_baseline(c2w, n_context, baseline, eps=0.01):
     """Rescale the camera centres of c2w (B, V, 4, 4), relative to view 0, by
     baseline / sqrt(m^2 + eps^2), m the mean distance of context views 1 .. n_context - 1 from view
@@ -171,37 +153,17 @@ class TinyScaleNAS3R(nas3r.NAS3R):
     def __init__(self, config, tiny):
         super().__init__(config)
         self.tiny = tiny
-        width = config.dec_dim if config.arch == "croco" else 2 * config.dec_dim  # camera tokens
-        per_view = nas3r.TwoStack if config.arch == "croco" else (lambda make: make())
         if tiny.correlation_radius:
             n_shifts = len(correlation_shifts(tiny.correlation_radius))
+            width = config.dec_dim if config.arch == "croco" else 2 * config.dec_dim
+            per_view = nas3r.TwoStack if config.arch == "croco" else (lambda make: make())
             self.correlation_embed = nn.Linear(n_shifts, config.enc_dim)
             self.correlation_camera = per_view(lambda: nn.Linear(4 * n_shifts + 8, width))
-        if tiny.pair_encoder:
-            self.pair_cnn = pair_cnn(tiny.pair_encoder)
-            self.pair_camera = per_view(lambda: nn.Linear(8 * tiny.pair_encoder, width))
 
     def tokens(self, x, grid, n_context, K_token):
-        """nas3r.NAS3R.tokens, the cost volume's tokens added; the camera tokens come back with
-        the cost volume's summary (4 S + 8) and the pair features (8 pair_encoder) appended,
-        (B, V, C + ...), for cameras to split off."""
-        hooks, camera = self.correlated_tokens(x, grid, n_context, K_token)
-        if self.tiny.pair_encoder:
-            camera = torch.cat([camera, self.pair_features(x, n_context)], -1)
-        return hooks, camera
-
-    def pair_features(self, x, n_context):
-        """x (B, V, 3, H, W) normalised -> (B, V, 8 pair_encoder): pair_cnn of each view stacked
-        with view 0 (view 0 with view 1 where that is a context view), averaged over the image."""
-        B, V = x.shape[:2]
-        partner = torch.zeros(V, dtype=torch.long, device=x.device)
-        partner[0] = 1 if n_context >= 2 else 0
-        pairs = torch.cat([x, x[:, partner]], 2).flatten(0, 1)  # (B V, 6, H, W)
-        return self.pair_cnn(pairs).mean((-2, -1)).unflatten(0, (B, V))  # (B, V, 8 width)
-
-    def correlated_tokens(self, x, grid, n_context, K_token):
-        """nas3r.NAS3R.tokens with the cost volume added to the encoder's patch tokens and its
-        summary appended to the camera tokens."""
+        """nas3r.NAS3R.tokens with the cost volume added to the encoder's patch tokens; the camera
+        tokens come back with the cost volume's summary appended (B, V, C + 4 S + 8), for
+        cameras to split off."""
         radius = self.tiny.correlation_radius
         if not radius:
             return super().tokens(x, grid, n_context, K_token)
@@ -218,20 +180,13 @@ class TinyScaleNAS3R(nas3r.NAS3R):
                                                                          summary], -1)
 
     def cameras(self, camera_tokens, n_context, image_size, intrinsics, extra=None):
-        """nas3r.NAS3R.cameras with the cost volume's summary and the pair features, each
-        projected, added to the camera head's normalised tokens; the context baseline fixed
-        afterwards."""
-        if self.tiny.pair_encoder:
-            camera_tokens, pairs = camera_tokens.split(
-                [camera_tokens.shape[-1] - 8 * self.tiny.pair_encoder, 8 * self.tiny.pair_encoder],
-                -1)
-            extra = self.pair_camera(pairs)  # (B, V, C)
+        """nas3r.NAS3R.cameras with the cost volume's summary, projected, added to the camera
+        head's normalised tokens, and the context baseline fixed afterwards."""
         if self.tiny.correlation_radius:
             n_summary = 4 * len(correlation_shifts(self.tiny.correlation_radius)) + 8
             camera_tokens, summary = camera_tokens.split(
                 [camera_tokens.shape[-1] - n_summary, n_summary], -1)
-            summary = self.correlation_camera(summary)  # (B, V, C)
-            extra = summary if extra is None else extra + summary
+            extra = self.correlation_camera(summary)  # (B, V, C)
         c2w, K = super().cameras(camera_tokens, n_context, image_size, intrinsics, extra)
         if self.tiny.context_baseline > 0:
             c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)

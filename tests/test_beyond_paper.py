@@ -53,10 +53,10 @@ def test_build_model_is_plain_nas3r_with_every_measure_off():
 @pytest.mark.parametrize("config", [MICRO, CROCO], ids=["vggt", "croco"])
 @pytest.mark.parametrize("n_context", [2, 3])
 def test_measured_model_keeps_targets_out_of_the_context_outputs(config, n_context):
-    """The cost volume and the pair encoder read view 0 (and view 1), the baseline the context
-    views only: new target images leave every context output exactly as it was."""
+    """The cost volume reads view 0 (and, symmetric, view 1), the baseline the context views
+    only: new target images leave every context output exactly as it was."""
     model = make_model(config, correlation_radius=4, correlation_symmetric=True,
-                       context_baseline=0.5, pair_encoder=8)
+                       context_baseline=0.5)
     x = images(V=4)
     y = x.clone()
     y[:, n_context:] = torch.rand_like(y[:, n_context:])
@@ -131,38 +131,8 @@ def test_cost_volume_reaches_the_patch_tokens_and_the_camera_tokens(config):
     assert (no_camera.depth - no_tokens.depth).abs().max() > 1e-6
 
 
-@pytest.mark.parametrize("config", [MICRO, CROCO], ids=["vggt", "croco"])
-def test_pair_encoder_reads_each_view_with_view_0_and_feeds_only_the_cameras(config):
-    """pair_features: view v's features change with views v and 0 only (view 0's with view 1, or
-    with itself where view 1 is a target); zeroing their projection changes the cameras, never
-    the depth."""
-    model = make_model(config, pair_encoder=8)
-    x = images(V=4)
-    y = x.clone()
-    y[:, 2] = torch.rand_like(y[:, 2])
-    z = x.clone()
-    z[:, 1] = torch.rand_like(z[:, 1])
-    with torch.no_grad():
-        fx, fy = model.pair_features(x, 2), model.pair_features(y, 2)
-        assert torch.equal(fx[:, [0, 1, 3]], fy[:, [0, 1, 3]])
-        assert (fx[:, 2] - fy[:, 2]).abs().max() > 1e-6
-        assert (fx[:, 0] - model.pair_features(z, 2)[:, 0]).abs().max() > 1e-6
-        assert torch.equal(model.pair_features(x, 1)[:, 0], model.pair_features(z, 1)[:, 0])
-        ref = model(x, 2)
-        for layer in model.pair_camera.modules():
-            if isinstance(layer, torch.nn.Linear):
-                layer.weight.zero_()
-                layer.bias.zero_()
-        off = model(x, 2)
-    assert fx.shape == (2, 4, 64)
-    assert (ref.c2w[:, 1:] - off.c2w[:, 1:]).abs().max() > 1e-4
-    assert torch.equal(ref.depth, off.depth)
-
-
 @pytest.mark.parametrize("changes,match", [
     (dict(correlation_radius=-1), "correlation_radius"),
-    (dict(pair_encoder=12), "pair_encoder"),
-    (dict(pair_encoder=-8), "pair_encoder"),
     (dict(context_baseline=-1.0), "context_baseline"),
     (dict(correlation_symmetric=True), "correlation_symmetric")])
 def test_bad_measure_config_raises_a_clear_value_error(changes, match):
