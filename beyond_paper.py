@@ -44,24 +44,18 @@ class TinyScaleConfig:
     correlation_radius: int = 0      # > 0: cost-volume tokens, shifts up to this many pixels
     correlation_symmetric: bool = False  # view 0's cost volume against view 1 instead of itself
     context_baseline: float = 0.0    # > 0: the context views' mean distance from view 0 is this
-    context_depth: float = 0.0       # > 0: instead, the context depths' geometric mean is this
 
     def __post_init__(self):
         if self.correlation_radius < 0:
             raise ValueError(f"correlation_radius: expected >= 0, got {self.correlation_radius}")
         if self.context_baseline < 0:
             raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
-        if self.context_depth < 0:
-            raise ValueError(f"context_depth: expected >= 0, got {self.context_depth}")
-        if self.context_depth and self.context_baseline:
-            raise ValueError("context_depth: fixes the scale that context_baseline fixes; "
-                             "set one of them to 0")
         if self.correlation_symmetric and not self.correlation_radius:
             raise ValueError("correlation_symmetric: needs correlation_radius > 0")
 
     @property
     def active(self):
-        return self.correlation_radius > 0 or self.context_baseline > 0 or self.context_depth > 0
+        return self.correlation_radius > 0 or self.context_baseline > 0
 
 
 def build_model(config, tiny=None):
@@ -197,18 +191,6 @@ class TinyScaleNAS3R(nas3r.NAS3R):
         if self.tiny.context_baseline > 0:
             c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)
         return c2w, K
-
-    def centres(self, hooks, grid, x, K, c2w):
-        """nas3r.NAS3R.centres with the scene's scale fixed by the depth (context_depth): every
-        context depth map of a scene divided by their joint geometric mean, times context_depth,
-        and lifted again, so the translations carry the scale (DDVO's normalisation; the
-        arithmetic mean let a few far pixels set it)."""
-        depth, means = super().centres(hooks, grid, x, K, c2w)
-        if not self.tiny.context_depth:
-            return depth, means
-        mean = depth.flatten(1).log().mean(1).exp()  # (B,) geometric mean
-        depth = depth * (self.tiny.context_depth / mean)[:, None, None, None]  # (B, Vc, H, W)
-        return depth, nas3r.lift_depth(depth, K, c2w)
 
 
 # ----------------------------------------------------------------------------- a diagnostic

@@ -257,9 +257,6 @@ def check_config(cfg, model_cfg, tiny):
     if tiny.context_baseline and cfg.n_context < 2:
         raise ValueError(f"--context-baseline: fixes the scale from >= 2 context views, "
                          f"got --n-context {cfg.n_context}")
-    if tiny.context_depth and model_cfg.centres != "depth":
-        raise ValueError(f"--context-depth: scales a predicted depth, needs --centres depth, "
-                         f"got --centres {model_cfg.centres}")
     size = model_cfg.image_size
     if len(size) != 2 or any(s % model_cfg.patch_size for s in size):
         raise ValueError(f"--image-size: expected H,W multiples of the patch size "

@@ -88,31 +88,6 @@ def test_context_baseline_fixes_the_scale_from_the_context_views(n_context):
         bp.normalise_baseline(b.c2w, 1, 0.7)
 
 
-@pytest.mark.parametrize("n_context", [2, 3])
-def test_context_depth_fixes_the_scale_from_the_context_depths(n_context):
-    """context_depth c: the same weights give each scene's context depth maps times one factor,
-    their joint geometric mean then c, the Gaussian centres lifted from that depth along the same rays,
-    and the cameras unchanged; new target images change no context output."""
-    x = images(V=4)
-    with torch.no_grad():
-        a = make_model(correlation_radius=4)(x, n_context)
-        b = make_model(correlation_radius=4, context_depth=3.0)(x, n_context)
-    mean = a.depth.flatten(1).log().mean(1).exp()  # (B,)
-    assert (mean - 3.0).abs().min() > 0.1  # the test has teeth: not already 3
-    assert torch.allclose(b.depth, a.depth * (3.0 / mean)[:, None, None, None], rtol=1e-5)
-    centres = a.c2w[:, :n_context, None, None, :3, 3]  # (B, Vc, 1, 1, 3)
-    a_means = a.means.view(*a.depth.shape, 3)  # (B, Vc, H, W, 3)
-    b_means = b.means.view(*b.depth.shape, 3)
-    gain = (3.0 / mean)[:, None, None, None, None]
-    assert torch.allclose(b_means - centres, (a_means - centres) * gain, atol=1e-4)
-    assert torch.equal(a.c2w, b.c2w) and torch.equal(a.K, b.K)
-    y = x.clone()
-    y[:, n_context:] = torch.rand_like(y[:, n_context:])
-    with torch.no_grad():
-        c = make_model(correlation_radius=4, context_depth=3.0)(y, n_context)
-    assert torch.equal(b.depth, c.depth) and torch.equal(b.means, c.means)
-
-
 def test_correlation_peaks_at_the_shift_between_the_views():
     """A view that is view 0 shifted by d (its pixel x shows view 0's x + d) correlates best
     at d, away from the borders; view 0 with itself at 0, with view 1 at -d."""
@@ -159,8 +134,6 @@ def test_cost_volume_reaches_the_patch_tokens_and_the_camera_tokens(config):
 @pytest.mark.parametrize("changes,match", [
     (dict(correlation_radius=-1), "correlation_radius"),
     (dict(context_baseline=-1.0), "context_baseline"),
-    (dict(context_depth=-1.0), "context_depth"),
-    (dict(context_depth=2.0, context_baseline=0.5), "context_depth"),
     (dict(correlation_symmetric=True), "correlation_symmetric")])
 def test_bad_measure_config_raises_a_clear_value_error(changes, match):
     with pytest.raises(ValueError, match=match):

@@ -160,9 +160,6 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--image-size", "20,20"], "patch size"),
     (["--correlation-radius", "-2"], "correlation_radius"),
     (["--n-context", "1"], "--context-baseline"),
-    (["--context-depth", "4"], "context_depth: fixes the scale"),
-    (["--context-baseline", "0", "--context-depth", "4", "--centres", "points"],
-     "--context-depth: scales a predicted depth"),
     (["--oracle", "poses"], "--oracle"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
 ])
