@@ -475,7 +475,6 @@ class ProceduralConfig:
     sideways_deg: float = 90.0            # motion direction within +-this of the view direction
     wobble_deg: float = 4.0               # amplitude of the slow yaw and pitch oscillation
     pure_motion: float = 0.0              # chance that a room's camera only turns or only steps
-    supersample: int = 1                  # screen: s x s rays per pixel, averaged (a box filter)
     # turntables (DTU-like orbits around an object)
     orbit_radius: tuple = (2.2, 3.5)      # camera distance to the object's centre (kept clear)
     elevation_deg: tuple = (15.0, 35.0)   # camera elevation above the centre
@@ -492,7 +491,6 @@ class ProceduralConfig:
 # the paths turning on the spot or stepping without turning. Validation and test stay walks.
 SCENE_CONFIGS = {
     "walks": ProceduralConfig(),
-    "walks_aa": ProceduralConfig(supersample=3),
     "well_posed": ProceduralConfig(fov_deg=(75.0, 100.0), step=(0.05, 0.12), yaw_rate=(0.2, 1.5),
                                    room_objects=(5, 8), object_distance=(1.0, 3.0),
                                    clearance=0.8, pure_motion=0.3),
@@ -777,12 +775,6 @@ class ProceduralDataset:
         c2w = spec.c2w[frames]                                     # (V, 4, 4)
         K = spec.intrinsics(self.image_size).expand(len(frames), 3, 3)
         images, depth = ray_cast(spec, c2w, K, self.image_size)
-        s = self.config.supersample
-        if s > 1:
-            big = spec.intrinsics((self.image_size[0] * s, self.image_size[1] * s))
-            fine, _ = ray_cast(spec, c2w, big.expand(len(frames), 3, 3),
-                               (self.image_size[0] * s, self.image_size[1] * s))
-            images = F.avg_pool2d(fine, s)
         return Scene(images, c2w, K.clone(), depth, self.name(i))
 
 
@@ -808,7 +800,6 @@ class ViewSampler:
     ramp_steps: int = 10_000           # training steps over which the bounds ramp
     fixed_gap: Optional[int] = None    # evaluation: always this gap (clamped to the scene)
     target_inclusive: bool = False     # targets may also be the outer frames (pixelSplat's choice)
-    target_outside: bool = False       # targets beyond the outer frames, up to gap / 2 (extrapolated)
 
     def __post_init__(self):
         if self.n_context < 2 or self.n_target < 0:
@@ -844,17 +835,12 @@ class ViewSampler:
             lo, hi = self.gap_bounds(step)
             hi = max(min(hi, n_frames - 1), need)
             gap = rng.randint(min(max(lo, need), hi), hi)
-        margin = min(max(1, gap // 2), (n_frames - 1 - gap) // 2) if self.target_outside else 0
-        margin = margin if 2 * margin >= self.n_target else 0     # too short: targets inside
-        start = rng.randint(margin, n_frames - 1 - gap - margin)
+        start = rng.randint(0, n_frames - 1 - gap)
         inner = list(range(start + 1, start + gap))
         extra = rng.sample(inner, self.n_context - 2)
         context = sorted([start, start + gap] + extra)
         pool = [f for f in range(start, start + gap + 1) if f not in extra] \
             if self.target_inclusive else [f for f in inner if f not in extra]
-        if margin:   # frames beyond either outer context frame
-            pool = list(range(start - margin, start)) + list(range(start + gap + 1,
-                                                                   start + gap + margin + 1))
         return context, sorted(rng.sample(pool, self.n_target))
 
 
@@ -863,7 +849,6 @@ CURRICULA = {
     # (turntables) each: gaps of 4-6 frames at first, 8-16 at the end, keep the context pair
     # overlapping at 50-75 degree FOV while the baseline grows 4x
     "procedural": ViewSampler(),
-    "extrapolate": ViewSampler(target_outside=True),
     "paper": ViewSampler(gap_min_start=10, gap_min_end=25, gap_max_start=10, gap_max_end=90,
                          ramp_steps=200_000),
 }

@@ -92,8 +92,6 @@ class TrainConfig:
     lpips_weight: float = 0.05       # gamma of MSE + gamma LPIPS (paper 0.05); 0 without weights
     lpips_vgg: str = ""              # torchvision VGG16 weights, or a folder with both LPIPS files
     lpips_lin: str = ""              # LPIPS v0.1 lin layers (the lpips package's vgg.pth)
-    per_context_weight: float = 0.0  # screen: each context view's Gaussians alone into the targets
-    blur_levels: int = 0             # screen: MSE also of both images blurred by 1, 2, 4.. px
     supervised: bool = False         # fine-tuning with ground truth (the paper's BlendedMVS
     #                                  table): add the point-map and pose terms of supervised_loss
     pretrained: str = ""             # public VGGT-1B / MASt3R weights to start from (the paper's
@@ -731,31 +729,6 @@ def supervised_loss(out, batch):
 SUPERVISED_WEIGHTS = (1.0, 0.1, 0.01)  # point maps, rotation, translation (the paper)
 
 
-def gauss_blur(x, sigma):
-    """Separable Gaussian blur of (N, C, H, W), replicate padding."""
-    r = int(3 * sigma) + 1
-    t = torch.arange(-r, r + 1.0, device=x.device)
-    g = torch.exp(-t ** 2 / (2 * sigma ** 2))
-    g = (g / g.sum()).to(x)
-    C = x.shape[1]
-    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
-    return F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), g.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
-
-
-def per_context_loss(out, batch):
-    """MSE of each context view's Gaussians rendered alone into the targets, averaged."""
-    n, (H, W) = batch.n_context, batch.images.shape[-2:]
-    w2c = render.invert_rigid(out.c2w[:, n:])  # (B, Vt, 4, 4)
-    total = 0.0
-    for j in range(n):
-        part = slice(j * H * W, (j + 1) * H * W)  # view j's Gaussians in (B, Vc*H*W, ...)
-        color = render.rasterize(out.means[:, part], out.quats[:, part], out.scales[:, part],
-                                 out.opacities[:, part], out.sh[:, part], w2c, out.K[:, n:],
-                                 (H, W)).color
-        total = total + F.mse_loss(color.permute(0, 1, 4, 2, 3), batch.images[:, n:])
-    return total / n
-
-
 def predict(model, images, n_context, K=None):
     """The model's NAS3ROutput (a DDP-wrapped one too); the given K reaches only a NAS3R-I model,
     the uncalibrated one predicts its own; with n_context = V every view is a context view."""
@@ -788,12 +761,6 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
         out = beyond_paper.with_truth(out, batch, cfg.oracle)
     rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
-    if cfg.per_context_weight:
-        loss = loss + cfg.per_context_weight * per_context_loss(out, batch)
-    if cfg.blur_levels:
-        pred, real = rendered.color.permute(0, 1, 4, 2, 3).flatten(0, 1), batch.images[:, batch.n_context:].flatten(0, 1)
-        for k in range(cfg.blur_levels):
-            loss = loss + F.mse_loss(gauss_blur(pred, 2.0 ** k), gauss_blur(real, 2.0 ** k))
     if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
         terms = supervised_loss(out, batch)
         loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))

@@ -479,15 +479,6 @@ def test_sampled_views_follow_the_rules():
     inclusive = data.ViewSampler(n_target=1, target_inclusive=True)
     hits = [inclusive.sample(30, 0, rng) for _ in range(200)]
     assert any(t[0] in c for c, t in hits)                         # targets may be outer frames
-    outside = data.ViewSampler(n_target=2, target_outside=True)
-    for _ in range(100):
-        context, target = outside.sample(40, 20_000, rng)
-        gap = context[-1] - context[0]
-        assert all(0 <= t < context[0] or context[-1] < t < 40 for t in target)
-        assert all(min(abs(t - context[0]), abs(t - context[-1])) <= gap // 2 for t in target)
-    long_gap = replace(outside, fixed_gap=16)
-    context, target = long_gap.sample(17, 0, rng)                  # no room beyond: inside
-    assert all(context[0] < t < context[-1] for t in target)
 
 
 # ----------------------------------------------------------------------------- training stream
