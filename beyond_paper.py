@@ -219,6 +219,87 @@ def with_truth(out, batch, part):
     return replace(out, c2w=c2w, K=K, depth=depth, means=means.flatten(1, 3))
 
 
+# ----------------------------------------------------------------------------- Gauss-Newton pose steps
+
+def detach_cameras(out, n_context):
+    """The output with its cameras cut from the network: c2w a leaf (its .grad collects dL/dc2w)
+    and the Gaussian centres lifted again along the leaf's rays. -> (NAS3ROutput, the network's
+    c2w (B, V, 4, 4), to backpropagate the turned gradient into)."""
+    c2w = out.c2w.detach().requires_grad_()
+    means = nas3r.lift_depth(out.depth, out.K[:, :n_context], c2w[:, :n_context])
+    return replace(out, c2w=c2w, means=means.flatten(1, 3)), out.c2w
+
+
+def se3_tangents(c2w):
+    """c2w G_i for the six generators of se(3) in each camera's own frame (turns about x, y, z,
+    then steps along x, y, z): c2w exp(sum xi_i G_i) moves the camera by xi (B, V, 4, 4)
+    -> (B, V, 6, 4, 4). The G_i are orthogonal, |G_i|^2 = 2 for turns, 1 for steps."""
+    G = c2w.new_zeros(6, 4, 4)
+    for i, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        G[i, b, a], G[i, a, b] = 1.0, -1.0  # [e_i]x
+        G[3 + i, i, 3] = 1.0
+    return c2w[:, :, None] @ G
+
+
+def skew(p):
+    """(..., 3) -> (..., 3, 3) with skew(p) w = p x w."""
+    x, y, z = p.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).unflatten(-1, (3, 3))
+
+
+def pose_hessians(rendered, c2w, K, n_context):
+    """Gauss-Newton matrices J^T J of the photometric loss for each camera's six moves, from the
+    target renders, as direct alignment computes them (Lucas-Kanade, DSO): a move xi shifts each
+    target pixel's point P (the rendered depth on its ray) and so its pixel u; J = dC/du du/dP
+    dP/dxi, dC/du the render's image gradient. A target moves by dP/dxi = [skew(P), -I]; a
+    context view v >= 1 moves its Gaussians, dP/dxi = M [-skew(Q), I] (M, Q: v's frame in the
+    target's, P in v's frame), weighted 1 / n_context (its share of each pixel, assumed).
+    rendered: RenderOutput of the targets; c2w (B, V, 4, 4); K (B, V, 3, 3) -> (B, V, 6, 6),
+    view 0's zero."""
+    color, alpha = rendered.color.detach(), rendered.alpha.detach()  # (B, Vt, H, W, 3), (B, Vt, H, W)
+    z = rendered.depth.detach() / alpha.clamp_min(1e-3)
+    c2w, K = c2w.detach(), K.detach()
+    Kt, B, V = K[:, n_context:], c2w.shape[0], c2w.shape[1]
+    eye = torch.eye(4, dtype=z.dtype, device=z.device).expand(*z.shape[:2], 4, 4)
+    P = nas3r.lift_depth(z, Kt, eye)  # (B, Vt, H, W, 3) in each target's frame
+    gy, gx = torch.gradient(color, dim=(2, 3))  # (B, Vt, H, W, 3) per pixel step
+    f = Kt[..., 0, 0, None, None, None]  # (B, Vt, 1, 1, 1); fx = fy
+    zz = P[..., 2:].clamp_min(1e-3)
+    dC_dP = torch.stack([gx * f / zz, gy * f / zz,  # (B, Vt, H, W, 3 colours, 3)
+                         -(gx * P[..., :1] + gy * P[..., 1:2]) * f / zz ** 2], -1)
+    dC_dP = dC_dP * (alpha > 0.5)[..., None, None]  # pixels the Gaussians cover
+    hessian = lambda J: torch.einsum("btpci,btpcj->btij", J, J)  # noqa: E731
+    H = c2w.new_zeros(B, V, 6, 6)
+    eye3 = torch.eye(3, dtype=z.dtype, device=z.device).expand(*P.shape, 3)
+    H[:, n_context:] = hessian((dC_dP @ torch.cat([skew(P), -eye3], -1)).flatten(2, 3))
+    w2c_t = invert_rigid(c2w[:, n_context:])  # (B, Vt, 4, 4)
+    for v in range(1, n_context):
+        T = w2c_t @ c2w[:, v:v + 1]  # (B, Vt, 4, 4): camera v -> target
+        M = T[..., None, None, :3, :3]
+        Q = torch.einsum("btji,bthwj->bthwi", T[..., :3, :3], P - T[..., None, None, :3, 3])
+        J = dC_dP @ (M @ torch.cat([-skew(Q), eye3], -1))  # (B, Vt, H, W, 3, 6)
+        H[:, v] = hessian(J.flatten(2, 3)).sum(1) / n_context
+    return H
+
+
+def gauss_newton_gradient(grad, c2w, H, damping):
+    """dL/dc2w (B, V, 4, 4) turned to the Gauss-Newton direction of each camera's six moves:
+    g = dL/dxi, d = (H + damping diag(H))^-1 g (Levenberg-Marquardt), rescaled to |g| so that
+    only the direction changes, then mapped back to a c2w gradient. Along the valley of a yaw
+    and a sideways step the loss is almost flat, so g points across it; d follows it.
+    -> (B, V, 4, 4); view 0's (fixed at I) unchanged."""
+    tangents = se3_tangents(c2w.detach())  # (B, V, 6, 4, 4)
+    g = (grad[:, :, None] * tangents).sum((-2, -1))  # (B, V, 6)
+    A = H + damping * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))
+    A = A + 1e-9 * torch.eye(6, dtype=A.dtype, device=A.device)  # view 0, empty renders
+    d = torch.linalg.solve(A[:, 1:], g[:, 1:, :, None])[..., 0]  # (B, V - 1, 6)
+    d = d * g[:, 1:].norm(dim=-1, keepdim=True) / d.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    metric = torch.tensor([2.0, 2, 2, 1, 1, 1], dtype=d.dtype, device=d.device)
+    turned = ((d / metric)[..., None, None] * tangents[:, 1:]).sum(2)  # (B, V - 1, 4, 4)
+    return torch.cat([grad[:, :1], turned], 1)
+
+
 # ----------------------------------------------------------------------------- test-time tool
 
 @dataclass(frozen=True)
