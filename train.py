@@ -101,8 +101,6 @@ class TrainConfig:
     #                                  run); optimiser and schedule start afresh
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
-    gauss_newton: float = 0.0        # > 0: each camera's gradient turned to the Gauss-Newton
-    #                                  direction, this Marquardt damping (beyond_paper); 0: off
     # bookkeeping
     seed: int = 0                    # model init and data stream
     out_dir: str = "runs/tiny"       # checkpoint, history, curves, strip
@@ -118,7 +116,7 @@ class TrainConfig:
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr", "pretrained_lr")
         at_least_zero = ("ramp_steps", "stop_step", "max_minutes", "warmup_steps", "val_every",
-                         "lpips_weight", "weight_decay", "threads", "gauss_newton")
+                         "lpips_weight", "weight_decay", "threads")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
@@ -761,19 +759,13 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
     out = predict(model, batch.images, batch.n_context, batch.K)
     if cfg.oracle:  # a diagnostic: one half from the ground truth
         out = beyond_paper.with_truth(out, batch, cfg.oracle)
-    if cfg.gauss_newton:  # beyond the paper: cameras cut off here, their gradient turned below
-        out, c2w_net = beyond_paper.detach_cameras(out, batch.n_context)
     rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
     loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
     if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
         terms = supervised_loss(out, batch)
         loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
     optimizer.zero_grad(set_to_none=True)
-    loss.backward(retain_graph=bool(cfg.gauss_newton))
-    if cfg.gauss_newton:
-        H = beyond_paper.pose_hessians(rendered, out.c2w, out.K, batch.n_context)
-        c2w_net.backward(beyond_paper.gauss_newton_gradient(out.c2w.grad, out.c2w, H,
-                                                            cfg.gauss_newton))
+    loss.backward()
     params = [p for p in model.parameters() if p.requires_grad]
     ok, norm = guard_and_clip(params, cfg)
     if ok:

@@ -16,7 +16,6 @@ import torch
 
 import beyond_paper as bp
 import data
-import nas3r
 import render
 from nas3r import NAS3R, NAS3RConfig
 
@@ -294,77 +293,3 @@ def test_with_truth_replaces_one_half_and_relifts_the_centres():
                                                   out.c2w[:, :2]).flatten(1, 3))
     with pytest.raises(ValueError, match="--oracle"):
         bp.with_truth(out, batch, "poses")
-
-
-def test_se3_tangents_are_the_derivatives_of_a_small_camera_move():
-    torch.manual_seed(0)
-    c2w = data.look_at(torch.tensor([[0.3, -0.2, -1.0]]), torch.zeros(3))[None]  # (1, 1, 4, 4)
-    tangents = bp.se3_tangents(c2w)  # (1, 1, 6, 4, 4)
-    for i in range(6):
-        xi = torch.zeros(6)
-        xi[i] = 1e-4
-        hat = torch.zeros(4, 4)
-        hat[:3, :3] = bp.skew(xi[:3])
-        hat[:3, 3] = xi[3:]
-        moved = c2w @ torch.linalg.matrix_exp(hat)
-        torch.testing.assert_close((moved - c2w) / 1e-4, tangents[:, :, i], atol=1e-3, rtol=0)
-
-
-
-def splat_scene(size=24):
-    """Two context views of a wall with a box before it, smoothly textured, as plain Gaussians
-    (one per context pixel), and a target between them -> (gaussians, c2w (1, 3, 4, 4), K)."""
-    K = torch.tensor([[20.0, 0, size / 2], [0, 20.0, size / 2], [0, 0, 1]]).expand(1, 3, 3, 3)
-    c2w = torch.eye(4).repeat(1, 3, 1, 1)
-    c2w[0, 1, :3, 3] = torch.tensor([0.3, 0.0, 0.0])
-    c2w[0, 2, :3, 3] = torch.tensor([0.15, 0.02, 0.05])
-    ramp = torch.arange(size ** 2, dtype=torch.float32).view(size, size) / size ** 2
-    depth = (3.0 + 0.5 * ramp + torch.tensor([0.0, 0.003])[:, None, None])[None]  # a slanted wall
-    depth[..., 8:16, 8:16] -= 1.0  # a box before it; no two points tie in z
-    points = nas3r.lift_depth(depth, K[:, :2], c2w[:, :2]).flatten(1, 3)  # (1, N, 3)
-    N = points.shape[1]
-    x, y = points[..., 0], points[..., 1]
-    colours = 0.5 + 0.4 * torch.stack([torch.sin(9 * x), torch.cos(7 * y), torch.sin(5 * (x + y))], -1)
-    scales = (depth.flatten(1) / 20.0 * 0.6)[..., None].expand(1, N, 3).contiguous()
-    quats = torch.tensor([1.0, 0, 0, 0]).expand(1, N, 4).contiguous()
-    sh = ((colours - 0.5) / render.SH_C0)[:, :, None]
-    return (points, quats, scales, torch.full((1, N), 0.95), sh), c2w, K
-
-
-def test_pose_hessian_of_a_target_matches_finite_differences_of_the_render():
-    gaussians, c2w, K = splat_scene()
-    draw = lambda c: render.rasterize(*gaussians, render.invert_rigid(c[:, 2:]), K[:, 2:],  # noqa: E731
-                                      (24, 24))
-    H = bp.pose_hessians(draw(c2w), c2w, K, n_context=2)[0, 2]  # (6, 6)
-    columns = []
-    for i in range(6):  # central differences of the target render along each move
-        hat = torch.zeros(4, 4)
-        hat[:3, :3] = bp.skew(torch.eye(6)[i, :3])
-        hat[:3, 3] = torch.eye(6)[i, 3:]
-        moved = [c2w.clone(), c2w.clone()]
-        for c, sign in zip(moved, (1, -1)):
-            c[0, 2] = c2w[0, 2] @ torch.linalg.matrix_exp(sign * 1e-3 * hat)
-        columns.append(((draw(moved[0]).color - draw(moved[1]).color) / 2e-3).flatten())
-    J = torch.stack(columns, 1)
-    reference = J.T @ J
-    g = torch.randn(6, 100, generator=torch.Generator().manual_seed(0))
-    step = lambda A: torch.linalg.solve(A + 0.1 * torch.diag(A.diagonal()), g)  # noqa: E731
-    cosine = torch.nn.functional.cosine_similarity(step(H), step(reference), dim=0)
-    assert cosine.median() > 0.97  # 0.86 with the coupling of turns and steps flipped
-    assert bp.pose_hessians(draw(c2w), c2w, K, n_context=2)[0, 0].abs().max() == 0  # view 0
-
-
-def test_gauss_newton_gradient_is_the_damped_solve_in_the_cameras_own_moves():
-    torch.manual_seed(0)
-    c2w = torch.cat([torch.eye(4)[None], data.look_at(torch.tensor([[0.4, 0.1, -0.2]]),
-                                                  torch.tensor([0.0, 0.0, 3.0]))])[None]
-    grad = torch.randn(1, 2, 4, 4)
-    A = torch.randn(1, 2, 6, 6)
-    H = A @ A.transpose(-1, -2) + 0.1 * torch.eye(6)
-    turned = bp.gauss_newton_gradient(grad, c2w, H, damping=0.5)
-    tangents = bp.se3_tangents(c2w)
-    g = (grad[:, :, None] * tangents).sum((-2, -1))[0, 1]  # dL/dxi of view 1
-    d = torch.linalg.solve(H[0, 1] + 0.5 * torch.diag(H[0, 1].diagonal()), g)
-    d = d * g.norm() / d.norm()
-    torch.testing.assert_close((turned[:, :, None] * tangents).sum((-2, -1))[0, 1], d)
-    torch.testing.assert_close(turned[:, 0], grad[:, 0])  # view 0 (fixed at I) untouched
