@@ -13,6 +13,18 @@ unless asked for, and every number it changes is reported beside the network's o
    - a fixed context baseline (normalise_baseline): the photometric loss cannot tell a scene from
      its scaled copy, and without a fixed scale the tiny model shrank translations and depth
      together onto the depth range's near bound.
+   - flow cameras (--flow-cameras true, FlowNet, flow_cameras; off in the tiny run): every
+     view's camera solved from a small optical-flow network's matches with view 0 instead of read
+     from the camera head, "pose from the network's correspondences" as in FlowMap (Smith et al.
+     2024) and FlowCam (Smith et al. 2023). The flow network (a PWC-Net) learns from its own
+     photometric warp error (flow_loss, Monodepth2's SSIM + L1) beside the rendering loss; its
+     forward-backward consistent matches give each pair's essential matrix (the 8-point
+     algorithm), refined by Levenberg-Marquardt on the Sampson distance; the context pair's
+     triangulation gives the other views' distances. No gradient passes through the solve: the
+     rendering loss teaches the depth and the Gaussians, the warp error the flow. At 64 px the
+     camera head learnt no pose from the rendering loss, nor from the true poses as labels, while
+     correspondence, each pixel finding its own match, is learnt in a few thousand steps. It
+     needs the intrinsics (NAS3R-I, --known-intrinsics true) or uses the predicted ones.
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -44,6 +56,8 @@ class TinyScaleConfig:
     correlation_radius: int = 0      # > 0: cost-volume tokens, shifts up to this many pixels
     correlation_symmetric: bool = False  # view 0's cost volume against view 1 instead of itself
     context_baseline: float = 0.0    # > 0: the context views' mean distance from view 0 is this
+    flow_cameras: bool = False       # the cameras solved from a flow network's matches
+    #                                  (FlowNet, flow_cameras) instead of the camera head's
 
     def __post_init__(self):
         if self.correlation_radius < 0:
@@ -55,7 +69,7 @@ class TinyScaleConfig:
 
     @property
     def active(self):
-        return self.correlation_radius > 0 or self.context_baseline > 0
+        return self.correlation_radius > 0 or self.context_baseline > 0 or self.flow_cameras
 
 
 def build_model(config, tiny=None):
@@ -159,6 +173,7 @@ class TinyScaleNAS3R(nas3r.NAS3R):
             per_view = nas3r.TwoStack if config.arch == "croco" else (lambda make: make())
             self.correlation_embed = nn.Linear(n_shifts, config.enc_dim)
             self.correlation_camera = per_view(lambda: nn.Linear(4 * n_shifts + 8, width))
+        self.flow = FlowNet() if tiny.flow_cameras else None
 
     def tokens(self, x, grid, n_context, K_token):
         """nas3r.NAS3R.tokens with the cost volume added to the encoder's patch tokens; the camera
@@ -191,6 +206,317 @@ class TinyScaleNAS3R(nas3r.NAS3R):
         if self.tiny.context_baseline > 0:
             c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)
         return c2w, K
+
+    def predict(self, images, n_context, intrinsics):
+        """nas3r.NAS3R.predict; with flow_cameras, every view's camera is then solved from the flow
+        network's matches (flow_cameras; the camera head's is kept only where that solve is not
+        finite) and the Gaussian centres are lifted with them, as with_truth does."""
+        out = super().predict(images, n_context, intrinsics)
+        if self.flow is None or images.shape[1] < 2:
+            return out
+        c2w = flow_cameras(self.flow, images, out.K)  # (B, V, 4, 4)
+        if self.tiny.context_baseline > 0:
+            c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)
+        finite = torch.isfinite(c2w).flatten(1).all(1)[:, None, None, None]  # (B, 1, 1, 1)
+        c2w = torch.where(finite, c2w, out.c2w.detach())
+        means = nas3r.lift_depth(out.depth, out.K[:, :n_context], c2w[:, :n_context])
+        return replace(out, c2w=c2w, means=means.flatten(1, 3))  # means (B, Vc H W, 3)
+
+
+# ----------------------------------------------------------------------------- flow cameras
+
+class FlowNet(nn.Module):
+    """A small PWC-Net (Sun et al. 2018, "PWC-Net: CNNs for optical flow using pyramid, warping,
+    and cost volume"), 0.35 M parameters: one convolutional pyramid for both images (16 / 32 / 64
+    channels at 1/2, 1/4, 1/8 resolution) and, from the coarsest level up, image b's features
+    warped by the flow so far, their local correlation with image a's (radius 3: 49 shifts), and
+    a decoder of four 3 x 3 convolutions that adds to the flow. It is taught by flow_loss alone.
+    a, b (N, 3, H, W) in [0, 1], H and W divisible by 8 -> the flows from a to b in pixels of
+    their own level, coarse to fine: [(N, 2, H/8, W/8), (N, 2, H/4, W/4), (N, 2, H/2, W/2),
+    (N, 2, H, W)], the last the H/2 one upsampled."""
+
+    def __init__(self, widths=(16, 32, 64), radius=3):
+        super().__init__()
+        act = lambda: nn.LeakyReLU(0.1)  # noqa: E731
+        conv = lambda i, o, s=1: nn.Sequential(nn.Conv2d(i, o, 3, s, 1), act())  # noqa: E731
+        ins = (3,) + widths[:-1]
+        self.pyramid = nn.ModuleList(nn.Sequential(conv(i, o, 2), conv(o, o))
+                                     for i, o in zip(ins, widths))
+        n_cost = (2 * radius + 1) ** 2
+        self.decoders = nn.ModuleList(nn.Sequential(conv(w + n_cost + 2, 64), conv(64, 48),
+                                                    conv(48, 32), nn.Conv2d(32, 2, 3, 1, 1))
+                                      for w in widths)
+        self.radius = radius
+
+    def features(self, images):  # (N, 3, H, W) -> one (N, C_l, H / 2^l, W / 2^l) per level
+        x, levels = images - 0.5, []
+        for stage in self.pyramid:
+            x = stage(x)
+            levels.append(x)
+        return levels
+
+    def forward(self, a, b):
+        fa, fb = self.features(a), self.features(b)
+        flow, flows = None, []
+        for level in reversed(range(len(fa))):  # coarse to fine
+            f = fa[level]
+            flow = f.new_zeros(len(f), 2, *f.shape[-2:]) if flow is None else upsample_flow(flow)
+            cost = local_correlation(f, warp(fb[level], flow), self.radius)  # (N, 49, h, w)
+            flow = flow + self.decoders[level](torch.cat([f, cost, flow], 1))
+            flows.append(flow)
+        return flows + [upsample_flow(flow)]
+
+
+def upsample_flow(flow):
+    """(N, 2, h, w) pixels -> (N, 2, 2h, 2w) pixels of the finer level (bilinear, values x 2)."""
+    return 2 * F.interpolate(flow, scale_factor=2, mode="bilinear", align_corners=False)
+
+
+def local_correlation(fa, fb, radius):
+    """Mean over channels of fa(x) fb(x + d) for every shift d in [-radius, radius]^2, zeros
+    beyond the border: fa, fb (N, C, h, w) -> (N, (2 radius + 1)^2, h, w), row-major shifts."""
+    h, w, r = fa.shape[-2], fa.shape[-1], radius
+    padded = F.pad(fb, (r, r, r, r))
+    return torch.stack([(fa * padded[..., dy:dy + h, dx:dx + w]).mean(1)
+                        for dy in range(2 * r + 1) for dx in range(2 * r + 1)], 1)
+
+
+def warp(image, flow):
+    """image sampled at each pixel's match: out(x) = image(x + flow(x)), bilinear, the border
+    repeated. image (N, C, h, w), flow (N, 2, h, w) pixels (x, y) -> (N, C, h, w)."""
+    N, _, h, w = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(h, device=flow.device, dtype=flow.dtype),
+                            torch.arange(w, device=flow.device, dtype=flow.dtype), indexing="ij")
+    x, y = xs + 0.5 + flow[:, 0], ys + 0.5 + flow[:, 1]  # (N, h, w) pixel coordinates
+    grid = torch.stack([2 * x / w - 1, 2 * y / h - 1], -1)  # (N, h, w, 2) in [-1, 1]
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def inside(flow):
+    """(N, 2, h, w) -> (N, h, w) bool: the match x + flow(x) lies in the image."""
+    h, w = flow.shape[-2:]
+    xs = torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5 + flow[:, 0]
+    ys = torch.arange(h, device=flow.device, dtype=flow.dtype)[:, None] + 0.5 + flow[:, 1]
+    return (xs >= 0) & (xs <= w) & (ys >= 0) & (ys <= h)
+
+
+def ssim_l1(a, b):
+    """Monodepth2's photometric error (Godard et al. 2019): 0.85 (1 - SSIM) / 2 + 0.15 |a - b|,
+    SSIM over 3 x 3 windows. a, b (N, 3, h, w) -> (N, h, w)."""
+    pool = lambda x: F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), 3, 1)  # noqa: E731
+    mu_a, mu_b = pool(a), pool(b)
+    var_a, var_b = pool(a * a) - mu_a ** 2, pool(b * b) - mu_b ** 2
+    cov = pool(a * b) - mu_a * mu_b
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    ssim = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1)
+                                                       * (var_a + var_b + c2))
+    return (0.85 * ((1 - ssim) / 2).clamp(0, 1) + 0.15 * (a - b).abs()).mean(1)
+
+
+def smoothness(flow, image, edge=10.0):
+    """Edge-aware second-order smoothness: |second differences of the flow| (pixels), weighted by
+    exp(-edge |image gradient|), so the flow may bend at the image's edges. flow (N, 2, h, w),
+    image (N, 3, h, w) -> 0-dim."""
+    terms = []
+    for dim in (-1, -2):
+        n = flow.shape[dim]
+        middle = flow.narrow(dim, 1, n - 2)
+        d2 = flow.narrow(dim, 2, n - 2) - 2 * middle + flow.narrow(dim, 0, n - 2)
+        grad = (image.narrow(dim, 2, n - 2) - image.narrow(dim, 0, n - 2)).abs().mean(1, True) / 2
+        terms.append((d2.abs() * torch.exp(-edge * grad)).mean())
+    return sum(terms)
+
+
+FLOW_LEVEL_WEIGHTS = (0.25, 0.5, 1.0)  # the photometric term at 1/4, 1/2 and full resolution
+FLOW_SMOOTHNESS = 0.05
+
+
+def flow_loss(flow_net, images):
+    """The flow network's self-supervised loss: each view v >= 1 against view 0, both ways, the
+    second image warped back by the flow (warp) and compared with the first (ssim_l1) at three
+    resolutions, pixels whose match leaves the image masked, plus the smoothness term. No label
+    anywhere. images (B, V, 3, H, W) -> 0-dim."""
+    B, V = images.shape[:2]
+    a = images[:, :1].expand(-1, V - 1, -1, -1, -1).flatten(0, 1)  # (B (V - 1), 3, H, W)
+    b = images[:, 1:].flatten(0, 1)
+    src, dst = torch.cat([a, b]), torch.cat([b, a])  # (2 B (V - 1), 3, H, W): both directions
+    flows = flow_net(src, dst)[-len(FLOW_LEVEL_WEIGHTS):]
+    loss = 0.0
+    for weight, flow in zip(FLOW_LEVEL_WEIGHTS, flows):
+        factor = src.shape[-1] // flow.shape[-1]
+        s, d = (F.avg_pool2d(x, factor) if factor > 1 else x for x in (src, dst))
+        keep = inside(flow).to(flow.dtype)  # (N, h, w)
+        error = ssim_l1(s, warp(d, flow))
+        loss = loss + weight * (error * keep).sum() / keep.sum().clamp_min(1)
+    return loss + FLOW_SMOOTHNESS * smoothness(flows[-1], src)
+
+
+def consistent(flow_ab, flow_ba, threshold=0.5):
+    """Forward-backward consistency, the flow network's own confidence: x's match lies in the
+    image and the backward flow there brings it back within threshold pixels.
+    flow_ab, flow_ba (N, 2, H, W) -> (N, H, W) bool."""
+    back = warp(flow_ba, flow_ab)  # the backward flow at each forward match
+    return inside(flow_ab) & ((flow_ab + back).norm(dim=1) < threshold)
+
+
+def pixel_rays(K, flow=None):
+    """Rays K^-1 [u + 0.5 + flow_x, v + 0.5 + flow_y, 1] of every pixel (moved by flow, if given),
+    zero-skew K (N, 3, 3), flow (N, 2, H, W) -> (N, H W, 3), row-major."""
+    N, _, H, W = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(H, device=K.device, dtype=K.dtype) + 0.5,
+                            torch.arange(W, device=K.device, dtype=K.dtype) + 0.5, indexing="ij")
+    u, v = xs + flow[:, 0].to(K.dtype), ys + flow[:, 1].to(K.dtype)  # (N, H, W)
+    x = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    y = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    return torch.stack([x, y, torch.ones_like(x)], -1).flatten(1, 2)  # (N, H W, 3)
+
+
+def skew(t):
+    """[t]_x with [t]_x y = t x y: (..., 3) -> (..., 3, 3)."""
+    z = torch.zeros_like(t[..., 0])
+    x, y, w = t.unbind(-1)
+    return torch.stack([z, -w, y, w, z, -x, -y, x, z], -1).unflatten(-1, (3, 3))
+
+
+def depths_in_both(R, t, x0, x1):
+    """Triangulated depths (z0, z1) of each match, z1 x1 = z0 R x0 + t in least squares (x1 the
+    ray in the second camera, X1 = R X0 + t). R (N, 3, 3), t (N, 3), x0, x1 (N, M, 3) -> z0, z1,
+    each (N, M)."""
+    a = x0 @ R.transpose(1, 2)  # (N, M, 3): R x0
+    aa, ab, bb = (a * a).sum(-1), (a * x1).sum(-1), (x1 * x1).sum(-1)
+    at, bt = (a * t[:, None]).sum(-1), (x1 * t[:, None]).sum(-1)
+    det = (aa * bb - ab * ab).clamp_min(1e-12)
+    return (ab * bt - bb * at) / det, (aa * bt - ab * at) / det
+
+
+def eight_point(x0, x1, w):
+    """Longuet-Higgins' 8-point algorithm, weighted: the essential matrix E with x1^T E x0 = 0 in
+    least squares, then its decomposition E = [t]_x R of the four that puts most weight in front
+    of both cameras (Hartley and Zisserman, "Multiple View Geometry", 9.6 and 11.1). Rays x0, x1
+    (N, M, 3), weights w (N, M) -> R (N, 3, 3), unit t (N, 3)."""
+    A = (x1[..., :, None] * x0[..., None, :]).flatten(-2)  # (N, M, 9): row-major E
+    e = torch.linalg.eigh((A * w[..., None]).transpose(1, 2) @ A).eigenvectors[..., 0]  # (N, 9)
+    U, _, Vh = torch.linalg.svd(e.unflatten(-1, (3, 3)))
+    U = U * torch.linalg.det(U).sign()[:, None, None]  # proper rotations (E is up to sign)
+    Vh = Vh * torch.linalg.det(Vh).sign()[:, None, None]
+    turn = U.new_tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    best, score = None, None
+    for Wz in (turn, turn.T):
+        for sign in (1.0, -1.0):
+            R, t = U @ Wz @ Vh, sign * U[..., 2]
+            z0, z1 = depths_in_both(R, t, x0, x1)
+            s = (w * ((z0 > 0) & (z1 > 0))).sum(-1)  # (N,)
+            if best is None:
+                best, score = (R, t), s
+            else:
+                better = s > score
+                best = (torch.where(better[:, None, None], R, best[0]),
+                        torch.where(better[:, None], t, best[1]))
+                score = torch.maximum(score, s)
+    return best
+
+
+def axis_angle_rotation(w):
+    """Rodrigues' rotation of the axis-angle vectors w (..., 3) -> (..., 3, 3)."""
+    theta = w.norm(dim=-1, keepdim=True)
+    half = torch.where(theta > 1e-8, torch.sin(theta / 2) / theta.clamp_min(1e-8), 0.5)
+    return quat_to_rotmat(torch.cat([torch.cos(theta / 2), half * w], -1))
+
+
+def sampson(R, t, x0, x1):
+    """Sampson's first-order distance of each match to the epipolar constraint of E = [t]_x R,
+    in the rays' (normalised) units. -> (N, M)."""
+    E = skew(t) @ R  # (N, 3, 3)
+    Ex0, Etx1 = x0 @ E.transpose(1, 2), x1 @ E  # (N, M, 3) each
+    den = Ex0[..., 0] ** 2 + Ex0[..., 1] ** 2 + Etx1[..., 0] ** 2 + Etx1[..., 1] ** 2
+    return (x1 * Ex0).sum(-1) / (den + 1e-12).sqrt()
+
+
+def refine_pose(R, t, x0, x1, w, scale, iterations=30):
+    """Levenberg-Marquardt on the Sampson distances (sampson), reweighted by a Cauchy loss of
+    the given scale (N,) so that wrong matches count little. Six parameters per pair, R' =
+    rot(omega) R and t' = (t + delta) / |t + delta|; a forward-difference Jacobian.
+    -> the refined R (N, 3, 3), unit t (N, 3)."""
+    apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, F.normalize(t + p[:, 3:], dim=-1))  # noqa
+    residual = lambda p: sampson(*apply(p), x0, x1)  # noqa: E731
+    p = R.new_zeros(len(R), 6)
+    damping = R.new_full((len(R),), 1e-3)
+    for _ in range(iterations):
+        r = residual(p)  # (N, M)
+        weights = w / (1 + (r / scale[:, None]) ** 2)
+        eps = 1e-6
+        J = torch.stack([(residual(p + eps * torch.eye(6, dtype=p.dtype, device=p.device)[k])
+                          - r) / eps for k in range(6)], -1)  # (N, M, 6)
+        JtW = (J * weights[..., None]).transpose(1, 2)  # (N, 6, M)
+        H, g = JtW @ J, (JtW @ r[..., None])[..., 0]  # (N, 6, 6), (N, 6)
+        Hd = H + damping[:, None, None] * (torch.diag_embed(H.diagonal(dim1=1, dim2=2)) +
+                                           1e-9 * torch.eye(6, dtype=H.dtype, device=H.device))
+        trial = p - torch.linalg.solve(Hd, g)
+        cost = lambda q: (weights * residual(q) ** 2).sum(-1)  # noqa: E731
+        better = cost(trial) < cost(p)
+        p = torch.where(better[:, None], trial, p)
+        damping = torch.where(better, damping / 3, damping * 3)
+    return apply(p)
+
+
+def weighted_median(values, weights):
+    """Per row: the value at which the sorted weights pass half their sum. (N, M) -> (N,)."""
+    v, order = values.sort(-1)
+    cum = weights.gather(-1, order).cumsum(-1)
+    index = (cum < cum[:, -1:] / 2).sum(-1, keepdim=True).clamp(max=values.shape[-1] - 1)
+    return v.gather(-1, index)[:, 0]
+
+
+def relative_pose(flow_ab, flow_ba, K, threshold=0.5):
+    """The pose of view b in view a's camera frame, X_b = R X_a + t with |t| = 1, from the
+    forward-backward consistent matches of the flows a -> b and b -> a (N, 2, H, W): 8-point,
+    then Levenberg-Marquardt (Cauchy scale 1/2 px). K (N, 3, 3) pixels, the same for both views
+    -> R (N, 3, 3), t (N, 3), the rays x_a, x_b (N, H W, 3), consistency weights (N, H W)."""
+    w = consistent(flow_ab, flow_ba, threshold).flatten(1).to(K.dtype) + 1e-9  # never all 0
+    x_a, x_b = pixel_rays(K, torch.zeros_like(flow_ab)), pixel_rays(K, flow_ab)
+    R, t = eight_point(x_a, x_b, w)
+    R, t = refine_pose(R, t, x_a, x_b, w, 0.5 / K[:, 0, 0])
+    return R, t, x_a, x_b, w
+
+
+def cameras_from_flows(forward, backward, K):
+    """Every view's camera from the flows between view 0 and view v >= 1: its rotation and
+    direction by relative_pose; its distance from view 0 (view 1's set to 1) by the weighted median,
+    over view 0's pixels triangulated from the pair (0, 1), of the scale s that best puts each on
+    its ray in view v, x_v x (R_v X + s t_v) = 0 in least squares. forward, backward
+    (B, V - 1, 2, H, W) pixels, view 0 -> v and v -> 0; K (B, 3, 3), every view's -> c2w
+    (B, V, 4, 4) relative to view 0, float64."""
+    B, n = forward.shape[:2]
+    solved = relative_pose(forward.flatten(0, 1).double(), backward.flatten(0, 1).double(),
+                           K.double().repeat_interleave(n, 0))
+    R, t, x0, xv, w = (q.unflatten(0, (B, n)) for q in solved)  # (B, V - 1, ...)
+    z0, z1 = depths_in_both(R[:, 0], t[:, 0], x0[:, 0], xv[:, 0])  # (B, H W): view 0's depths
+    X = z0[..., None] * x0[:, 0]  # (B, H W, 3) in view 0's frame at the pair (0, 1)'s scale
+    good = w[:, 0] * ((z0 > 0) & (z1 > 0))  # (B, H W)
+    scales = [torch.ones_like(z0[:, 0])]
+    for v in range(1, n):  # views 2..: s = -(p . q) / (q . q), p = x x R X, q = x x t
+        p = torch.cross(xv[:, v], X @ R[:, v].transpose(1, 2), dim=-1)  # (B, H W, 3)
+        q = torch.cross(xv[:, v], t[:, v, None].expand_as(p), dim=-1)
+        qq = (q * q).sum(-1)
+        s = -(p * q).sum(-1) / qq.clamp_min(1e-12)
+        scales.append(weighted_median(s, good * w[:, v] * qq + 1e-12).clamp_min(0))
+    w2c = nas3r.rigid(R, t * torch.stack(scales, 1)[..., None])  # (B, V - 1, 4, 4)
+    eye = torch.eye(4, dtype=w2c.dtype, device=w2c.device).expand(B, 1, 4, 4)
+    return torch.cat([eye, invert_rigid(w2c)], 1)
+
+
+@torch.no_grad()
+def flow_cameras(flow_net, images, K):
+    """The cameras of cameras_from_flows, from the flow network's flows between view 0 and every
+    other view. Each view's camera reads its own image and views 0 and 1 only, so no target
+    reaches a context output. No gradient. images (B, V, 3, H, W), K (B, V, 3, 3) pixels ->
+    c2w (B, V, 4, 4) relative to view 0, view 1 at distance 1, images' dtype."""
+    B, V = images.shape[:2]
+    a = images[:, :1].expand(-1, V - 1, -1, -1, -1).flatten(0, 1)  # (B (V - 1), 3, H, W)
+    b = images[:, 1:].flatten(0, 1)
+    forward, backward = (f.unflatten(0, (B, V - 1)) for f in
+                         (flow_net(a, b)[-1], flow_net(b, a)[-1]))  # (B, V - 1, 2, H, W)
+    return cameras_from_flows(forward, backward, K[:, 0]).to(images.dtype)
 
 
 # ----------------------------------------------------------------------------- a diagnostic

@@ -99,6 +99,8 @@ class TrainConfig:
     pretrained_lr: float = 0.1       # learning-rate factor of the --pretrained part (authors' 0.1)
     init: str = ""                   # start from this checkpoint's weights (e.g. a self-supervised
     #                                  run); optimiser and schedule start afresh
+    flow_warmup: int = 0             # --flow-cameras: the first this many steps train the flow
+    #                                  network alone (its cameras are noise until it has learnt)
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -115,8 +117,8 @@ class TrainConfig:
     def __post_init__(self):
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr", "pretrained_lr")
-        at_least_zero = ("ramp_steps", "stop_step", "max_minutes", "warmup_steps", "val_every",
-                         "lpips_weight", "weight_decay", "threads")
+        at_least_zero = ("ramp_steps", "flow_warmup", "stop_step", "max_minutes",
+                         "warmup_steps", "val_every", "lpips_weight", "weight_decay", "threads")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
@@ -264,6 +266,9 @@ def check_config(cfg, model_cfg, tiny):
     if cfg.supervised and cfg.data != "procedural" and not (Path(cfg.data) / "train").is_dir():
         raise ValueError(f"--supervised: needs data with ground-truth cameras, got --data "
                          f"{cfg.data}")
+    if cfg.flow_warmup and not tiny.flow_cameras:
+        raise ValueError(f"--flow-warmup: trains the flow network of --flow-cameras true, which "
+                         f"is off, got --flow-warmup {cfg.flow_warmup}")
     if cfg.oracle and cfg.oracle not in beyond_paper.ORACLE_PARTS:
         raise ValueError(f"--oracle: expected one of {beyond_paper.ORACLE_PARTS} or nothing, "
                          f"got {cfg.oracle!r}")
@@ -753,25 +758,38 @@ def guard_and_clip(params, cfg):
 
 
 def train_step(model, optimizer, batch, lpips, cfg, step):
-    """One optimiser step of the method on one batch. Returns a dict of float statistics."""
+    """One optimiser step of the method on one batch. Returns a dict of float statistics. With
+    beyond_paper's flow cameras, the flow network's own loss is added (and is all there is in the
+    first cfg.flow_warmup steps); each part's gradients are guarded and clipped on their own."""
     for group in optimizer.param_groups:  # --pretrained: its part at lr_scale (optimizer_groups)
         group["lr"] = lr_at(step, cfg) * group.get("lr_scale", 1.0)
-    out = predict(model, batch.images, batch.n_context, batch.K)
-    if cfg.oracle:  # a diagnostic: one half from the ground truth
-        out = beyond_paper.with_truth(out, batch, cfg.oracle)
-    rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
-    loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips, cfg)
-    if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
-        terms = supervised_loss(out, batch)
-        loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
+    flow_net = getattr(unwrap(model), "flow", None)
+    loss, stats = 0.0, {"psnr": float("nan")}
+    if flow_net is None or step >= cfg.flow_warmup:
+        out = predict(model, batch.images, batch.n_context, batch.K)
+        if cfg.oracle:  # a diagnostic: one half from the ground truth
+            out = beyond_paper.with_truth(out, batch, cfg.oracle)
+        rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
+        loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips,
+                                     cfg)
+        if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
+            terms = supervised_loss(out, batch)
+            loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
+        stats["psnr"] = -10 * math.log10(max(mse.item(), 1e-10))
+    if flow_net is not None:  # beyond the paper: the flow network behind the cameras
+        flow_term = beyond_paper.flow_loss(flow_net, batch.images)
+        loss, stats["flow_loss"] = loss + flow_term, flow_term.item()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    params = [p for p in model.parameters() if p.requires_grad]
-    ok, norm = guard_and_clip(params, cfg)
-    if ok:
+    flow_params = set(flow_net.parameters()) if flow_net is not None else set()
+    parts = [[p for p in model.parameters() if p.requires_grad and p not in flow_params],
+             list(flow_params)]
+    results = [guard_and_clip(params, cfg) for params in parts if any(p.grad is not None
+                                                                      for p in params)]
+    if any(ok for ok, _ in results):
         optimizer.step()
-    return {"loss": loss.item(), "psnr": -10 * math.log10(max(mse.item(), 1e-10)),
-            "grad_norm": norm, "skipped": not ok}
+    return {**stats, "loss": loss.item(), "grad_norm": results[0][1],
+            "skipped": not all(ok for ok, _ in results)}
 
 
 def lr_at(step, cfg):
@@ -1135,8 +1153,11 @@ def log_line(step, window, skipped, stream, t_start, first, end, cfg, log):
     eta = elapsed / max(1, step - first) * (end - step)
     row = {"step": step, "lr": lr_at(step - 1, cfg), "loss": mean("loss"), "psnr": mean("psnr"),
            "grad_norm": mean("grad_norm"), "skipped": skipped, "ms": ms}
+    flow = f"flow loss {mean('flow_loss'):.5f} | " if "flow_loss" in kept[0] else ""
+    if flow:
+        row["flow_loss"] = mean("flow_loss")
     log(f"step {step:6d}/{end} | lr {row['lr']:.2e} | loss {row['loss']:.5f} | "
-        f"psnr {row['psnr']:5.2f} | gnorm {row['grad_norm']:6.3f} | skipped {skipped} "
+        f"psnr {row['psnr']:5.2f} | {flow}gnorm {row['grad_norm']:6.3f} | skipped {skipped} "
         f"(scenes {stream.n_skipped}) | {ms:5.0f} ms/step | eta {format_eta(eta)}")
     return row
 

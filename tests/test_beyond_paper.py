@@ -17,7 +17,7 @@ import torch
 import beyond_paper as bp
 import data
 import render
-from nas3r import NAS3R, NAS3RConfig
+from nas3r import NAS3R, NAS3RConfig, lift_depth
 
 H, W = 32, 48
 MICRO = NAS3RConfig(image_size=(H, W), enc_dim=32, enc_depth=1, enc_heads=2, dec_dim=32,
@@ -293,3 +293,151 @@ def test_with_truth_replaces_one_half_and_relifts_the_centres():
                                                   out.c2w[:, :2]).flatten(1, 3))
     with pytest.raises(ValueError, match="--oracle"):
         bp.with_truth(out, batch, "poses")
+
+
+# ----------------------------------------------------------------------------- flow cameras
+
+def true_flow(batch, i, j):
+    """The flow from view i to view j (B, 2, H, W) that the true depth and cameras imply."""
+    X = lift_depth(batch.depth[:, i:i + 1], batch.K[:, i:i + 1],
+                   batch.c2w[:, i:i + 1])[:, 0]  # (B, H, W, 3): view i's pixels, view 0's frame
+    w2c = render.invert_rigid(batch.c2w[:, j])  # (B, 4, 4)
+    p = torch.einsum("bij,bhwj->bhwi", w2c[:, :3, :3], X) + w2c[:, None, None, :3, 3]
+    uv = torch.einsum("bij,bhwj->bhwi", batch.K[:, j], p)
+    H, W = X.shape[1:3]
+    ys, xs = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    return (uv[..., :2] / uv[..., 2:] - torch.stack([xs, ys], -1)).permute(0, 3, 1, 2)
+
+
+def angle_deg(a, b):
+    """The angle between the vectors a and b (..., 3), degrees."""
+    cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
+    return torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+
+
+def test_cameras_from_the_true_flows_are_the_true_cameras():
+    """Flows that the true depth and cameras imply (occluded pixels fail the forward-backward
+    test by themselves) give back every view's rotation and direction, and the target's distance
+    relative to the context pair's, of three procedural rooms at gaps 5, 10, 15."""
+    ds = data.ProceduralDataset("val", kind="room", n_scenes=3)
+    for name, entry in data.make_eval_index(ds, (5, 10, 15), 1).items():
+        batch = data.make_batch([ds.scene(ds.find(name), entry["context"] + entry["target"])], 2)
+        forward = torch.stack([true_flow(batch, 0, v) for v in (1, 2)], 1)  # (1, 2, 2, H, W)
+        backward = torch.stack([true_flow(batch, v, 0) for v in (1, 2)], 1)
+        c2w = bp.cameras_from_flows(forward, backward, batch.K[:, 0])  # (1, 3, 4, 4)
+        truth = batch.c2w.double()
+        turn = c2w[0, 1:, :3, :3].transpose(1, 2) @ truth[0, 1:, :3, :3]  # (2, 3, 3)
+        cos = ((turn.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
+        assert torch.rad2deg(torch.acos(cos)).max() < 0.1, name
+        assert angle_deg(c2w[0, 1:, :3, 3], truth[0, 1:, :3, 3]).max() < 0.1, name
+        assert c2w[0, 1, :3, 3].norm() == pytest.approx(1.0)
+        ratio = c2w[0, 2, :3, 3].norm() / (truth[0, 2, :3, 3].norm() / truth[0, 1, :3, 3].norm())
+        assert ratio == pytest.approx(1.0, abs=1e-3), name
+        assert torch.equal(c2w[0, 0], torch.eye(4, dtype=c2w.dtype))
+
+
+def synthetic_matches(n=300, seed=0, noise=0.0, outliers=0.0):
+    """Random points in front of two cameras: rays x0, x1 (1, n, 3) of the true (R, t), unit t."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.cat([torch.rand(n, 2, generator=g, dtype=torch.float64) * 4 - 2,
+                   torch.rand(n, 1, generator=g, dtype=torch.float64) * 6 + 3], -1)
+    R = bp.axis_angle_rotation(torch.tensor([0.05, -0.12, 0.03], dtype=torch.float64))
+    t = torch.nn.functional.normalize(torch.tensor([0.7, 0.1, 0.2], dtype=torch.float64), dim=0)
+    X1 = X @ R.T + t
+    x0, x1 = X / X[:, 2:], X1 / X1[:, 2:]
+    x1 = x1 + noise * torch.cat([torch.randn(n, 2, generator=g, dtype=torch.float64),
+                                 torch.zeros(n, 1, dtype=torch.float64)], -1)
+    wrong = torch.rand(n, generator=g) < outliers
+    x1[wrong, :2] += torch.rand(int(wrong.sum()), 2, generator=g, dtype=torch.float64) * 0.3 - 0.15
+    return x0[None], x1[None], R[None], t[None]
+
+
+def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
+    """Exact matches: the 8-point algorithm gives the true pose (the decomposition with the
+    points in front). 10 % outliers: it is tens of degrees off, and the Cauchy-weighted
+    Levenberg-Marquardt brings it back within a degree and never raises its own cost."""
+    x0, x1, R, t = synthetic_matches()
+    w = torch.ones(1, x0.shape[1], dtype=torch.float64)
+    R8, t8 = bp.eight_point(x0, x1, w)
+    assert torch.allclose(R8, R, atol=1e-8) and torch.allclose(t8, t, atol=1e-8)
+    x0, x1, R, t = synthetic_matches(noise=0.002, outliers=0.1)
+    R8, t8 = bp.eight_point(x0, x1, w)
+    Rr, tr = bp.refine_pose(R8, t8, x0, x1, w, torch.tensor([0.005], dtype=torch.float64))
+    err = lambda Ra, ta: (angle_deg(ta, t).item(), torch.linalg.matrix_norm(Ra - R).item())
+    assert err(R8, t8)[0] > 10 and err(Rr, tr)[0] < 1.0  # degrees of the direction
+    assert err(Rr, tr)[1] < 0.1 * err(R8, t8)[1]
+    cauchy = lambda Ra, ta: torch.log1p((bp.sampson(Ra, ta, x0, x1) / 0.005) ** 2).sum()
+    assert cauchy(Rr, tr) <= cauchy(R8, t8)
+
+
+def test_warp_inside_and_consistency_follow_a_known_shift():
+    """A flow of (+2, -1) px reads image(x + 2, y - 1); matches leaving the image are outside;
+    a flow and its negative are consistent where both stay inside, a flow and itself are not."""
+    image = torch.rand(1, 3, 16, 24, generator=torch.Generator().manual_seed(0))
+    flow = torch.tensor([2.0, -1.0]).view(1, 2, 1, 1).expand(1, 2, 16, 24).contiguous()
+    out = bp.warp(image, flow)
+    assert torch.allclose(out[..., 1:, :-2], image[..., :-1, 2:], atol=1e-6)
+    keep = bp.inside(flow)[0]
+    assert keep[1:, :-2].all() and not keep[0].any() and not keep[:, -1].any()
+    both = bp.consistent(flow, -flow)[0]
+    assert both[2:-2, 3:-3].all() and not bp.consistent(flow, flow).any()
+
+
+def test_local_correlation_peaks_at_the_shift():
+    """Features of b that are a's moved by (dy, dx) correlate best at that shift (row-major)."""
+    fa = torch.randn(1, 64, 20, 20, generator=torch.Generator().manual_seed(0))
+    for dy, dx in [(1, -2), (-3, 3), (0, 0)]:
+        fb = torch.roll(fa, (dy, dx), (-2, -1))  # fb(x + d) = fa(x)
+        cost = bp.local_correlation(fa, fb, 3)  # (1, 49, 20, 20)
+        assert (cost[0, :, 5:15, 5:15].argmax(0) == (dy + 3) * 7 + (dx + 3)).all()
+
+
+def test_flow_loss_prefers_the_true_shift_and_teaches_the_flow_network():
+    """The photometric term is 0 for an image and itself, and lower at a pair's true flow than at
+    none; second differences of an affine flow are 0. Its gradient reaches every weight of the
+    flow network, and a few steps on one pair lower it."""
+    g = torch.Generator().manual_seed(0)
+    base = torch.nn.functional.avg_pool2d(torch.rand(1, 3, 40, 40, generator=g), 3, 1)
+    a, b = base[..., 2:34, 2:34], base[..., 2:34, 4:36]  # b(x) = a(x + 2): flow a -> b is -2
+    assert bp.ssim_l1(a, a).abs().max() < 1e-6
+    shift = torch.tensor([-2.0, 0.0]).view(1, 2, 1, 1).expand(1, 2, 32, 32)
+    assert bp.ssim_l1(a, bp.warp(b, shift))[..., 4:-4, 4:-4].mean() < 1e-6
+    assert bp.ssim_l1(a, b).mean() > 0.01
+    ys, xs = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    assert bp.smoothness(torch.stack([0.1 * xs + ys, -0.3 * ys])[None], a) < 1e-5
+    torch.manual_seed(0)
+    net = bp.FlowNet()
+    pair = torch.stack([a, b], 1)  # (1, 2, 3, 32, 32)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for step in range(15):
+        loss = bp.flow_loss(net, pair)
+        opt.zero_grad()
+        loss.backward()
+        if step == 0:
+            assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.9 * losses[0], losses
+
+
+@pytest.mark.parametrize("n_context", [2, 3])
+def test_flow_cameras_replace_the_camera_heads_and_keep_targets_out_of_the_context(n_context):
+    """With flow_cameras the model's cameras are flow_cameras' (the Gaussians lifted with them),
+    and new target images leave every context output, cameras included, as it was."""
+    model = make_model(context_baseline=0.5, flow_cameras=True)
+    x = images(V=4)
+    K = render.intrinsics(*torch.tensor([40.0, 40.0, W / 2, H / 2]).split(1)).expand(2, 4, 3, 3)
+    with torch.no_grad():
+        a = model(x, n_context, K)
+        expected = bp.normalise_baseline(bp.flow_cameras(model.flow, x, a.K), n_context, 0.5)
+        y = x.clone()
+        y[:, n_context:] = torch.rand_like(y[:, n_context:])
+        b = model(y, n_context, K)
+    assert torch.allclose(a.c2w, expected)
+    lifted = lift_depth(a.depth, a.K[:, :n_context], a.c2w[:, :n_context]).flatten(1, 3)
+    assert torch.allclose(a.means, lifted)
+    for name in ("depth", "means", "scales", "opacities", "sh"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert torch.equal(a.c2w[:, :n_context], b.c2w[:, :n_context])
+    assert (a.c2w[:, n_context:] - b.c2w[:, n_context:]).abs().max() > 1e-5  # it has teeth

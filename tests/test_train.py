@@ -161,6 +161,7 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--correlation-radius", "-2"], "correlation_radius"),
     (["--n-context", "1"], "--context-baseline"),
     (["--oracle", "poses"], "--oracle"),
+    (["--flow-warmup", "100"], "--flow-warmup"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
 ])
 def test_bad_flags_are_refused_in_one_line(argv, message, capsys):
@@ -392,3 +393,32 @@ def test_oracle_runs_say_so_and_record_it(tmp_path, capsys):
     assert "DIAGNOSTIC: the cameras come from the ground truth" in capsys.readouterr().out
     assert torch.load(tmp_path / "ckpt.pt", weights_only=True)["train_config"]["oracle"] == \
         "cameras"
+
+
+def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path):
+    """--flow-cameras true --flow-warmup 1: the first step moves the flow network's weights and
+    nothing else, the second the depth and Gaussian heads too; the camera head, whose cameras
+    the flow's replace, never. The flow loss is logged, and validation runs on the checkpoint."""
+    argv = MICRO + ["--out_dir", str(tmp_path), "--flow_cameras", "true", "--context_baseline",
+                    "0.5", "--known_intrinsics", "true", "--flow_warmup", "1", "--lr", "1e-3",
+                    "--warmup_steps", "0"]
+    cfg, model_cfg, tiny = train.parse_args(argv)
+    torch.manual_seed(0)
+    model = beyond_paper.build_model(model_cfg, tiny)
+    optimizer = torch.optim.AdamW(train.optimizer_groups(model, cfg), lr=cfg.lr)
+    stream = data.TrainStream(train.make_datasets(cfg, model_cfg.image_size),
+                              train.make_sampler(cfg), cfg.batch_size, 0)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    moved = lambda prefix: any(not torch.equal(before[n], p) for n, p in  # noqa: E731
+                               model.named_parameters() if n.startswith(prefix))
+    first = train.train_step(model, optimizer, stream.next(0), None, cfg, 0)
+    assert moved("flow.") and not moved("depth_head.") and not moved("gaussian_head.")
+    assert math.isnan(first["psnr"]) and first["flow_loss"] == pytest.approx(first["loss"])
+    second = train.train_step(model, optimizer, stream.next(1), None, cfg, 1)
+    assert moved("depth_head.") and moved("gaussian_head.") and not moved("camera_head.")
+    assert math.isfinite(second["psnr"]) and second["loss"] > second["flow_loss"]
+    train.main(argv + ["--max_steps", "2", "--log_every", "1", "--val_every", "2",
+                       "--val_scenes", "1"])
+    history = torch.load(tmp_path / "ckpt.pt", weights_only=True)["history"]
+    assert [h["flow_loss"] > 0 for h in history if "loss" in h] == [True, True]
+    assert [h["val"]["auc@20"] is not None for h in history if "val" in h] == [True]
