@@ -281,13 +281,20 @@ def local_correlation(fa, fb, radius):
                         for dy in range(2 * r + 1) for dx in range(2 * r + 1)], 1)
 
 
+def matches(flow):
+    """Each pixel's match, its centre (render.py's convention: pixel (u, v) at (u + 0.5, v + 0.5))
+    moved by the flow: flow (N, 2, h, w) pixels (x, y) -> x, y (N, h, w) pixel coordinates."""
+    h, w = flow.shape[-2:]
+    u = torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5
+    v = torch.arange(h, device=flow.device, dtype=flow.dtype)[:, None] + 0.5
+    return u + flow[:, 0], v + flow[:, 1]
+
+
 def warp(image, flow):
     """image sampled at each pixel's match: out(x) = image(x + flow(x)), bilinear, the border
     repeated. image (N, C, h, w), flow (N, 2, h, w) pixels (x, y) -> (N, C, h, w)."""
-    N, _, h, w = flow.shape
-    ys, xs = torch.meshgrid(torch.arange(h, device=flow.device, dtype=flow.dtype),
-                            torch.arange(w, device=flow.device, dtype=flow.dtype), indexing="ij")
-    x, y = xs + 0.5 + flow[:, 0], ys + 0.5 + flow[:, 1]  # (N, h, w) pixel coordinates
+    h, w = flow.shape[-2:]
+    x, y = matches(flow)  # (N, h, w) each
     grid = torch.stack([2 * x / w - 1, 2 * y / h - 1], -1)  # (N, h, w, 2) in [-1, 1]
     return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
@@ -295,9 +302,8 @@ def warp(image, flow):
 def inside(flow):
     """(N, 2, h, w) -> (N, h, w) bool: the match x + flow(x) lies in the image."""
     h, w = flow.shape[-2:]
-    xs = torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5 + flow[:, 0]
-    ys = torch.arange(h, device=flow.device, dtype=flow.dtype)[:, None] + 0.5 + flow[:, 1]
-    return (xs >= 0) & (xs <= w) & (ys >= 0) & (ys <= h)
+    x, y = matches(flow)
+    return (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
 
 
 def ssim_l1(a, b):
@@ -359,13 +365,10 @@ def consistent(flow_ab, flow_ba, threshold=0.5):
     return inside(flow_ab) & ((flow_ab + back).norm(dim=1) < threshold)
 
 
-def pixel_rays(K, flow=None):
-    """Rays K^-1 [u + 0.5 + flow_x, v + 0.5 + flow_y, 1] of every pixel (moved by flow, if given),
-    zero-skew K (N, 3, 3), flow (N, 2, H, W) -> (N, H W, 3), row-major."""
-    N, _, H, W = flow.shape
-    ys, xs = torch.meshgrid(torch.arange(H, device=K.device, dtype=K.dtype) + 0.5,
-                            torch.arange(W, device=K.device, dtype=K.dtype) + 0.5, indexing="ij")
-    u, v = xs + flow[:, 0].to(K.dtype), ys + flow[:, 1].to(K.dtype)  # (N, H, W)
+def pixel_rays(K, flow):
+    """Rays K^-1 [u + 0.5 + flow_x, v + 0.5 + flow_y, 1] of every pixel's match (a zero flow: of
+    the pixels themselves), zero-skew K (N, 3, 3), flow (N, 2, H, W) -> (N, H W, 3), row-major."""
+    u, v = matches(flow.to(K.dtype))  # (N, H, W) each
     x = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
     y = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
     return torch.stack([x, y, torch.ones_like(x)], -1).flatten(1, 2)  # (N, H W, 3)
@@ -441,12 +444,12 @@ def refine_pose(R, t, x0, x1, w, scale, iterations=30):
     residual = lambda p: sampson(*apply(p), x0, x1)  # noqa: E731
     p = R.new_zeros(len(R), 6)
     damping = R.new_full((len(R),), 1e-3)
+    eps = 1e-6
+    steps = eps * torch.eye(6, dtype=p.dtype, device=p.device)  # one parameter each
     for _ in range(iterations):
         r = residual(p)  # (N, M)
         weights = w / (1 + (r / scale[:, None]) ** 2)
-        eps = 1e-6
-        J = torch.stack([(residual(p + eps * torch.eye(6, dtype=p.dtype, device=p.device)[k])
-                          - r) / eps for k in range(6)], -1)  # (N, M, 6)
+        J = torch.stack([(residual(p + steps[k]) - r) / eps for k in range(6)], -1)  # (N, M, 6)
         JtW = (J * weights[..., None]).transpose(1, 2)  # (N, 6, M)
         H, g = JtW @ J, (JtW @ r[..., None])[..., 0]  # (N, 6, 6), (N, 6)
         Hd = H + damping[:, None, None] * (torch.diag_embed(H.diagonal(dim1=1, dim2=2)) +

@@ -760,7 +760,8 @@ def guard_and_clip(params, cfg):
 def train_step(model, optimizer, batch, lpips, cfg, step):
     """One optimiser step of the method on one batch. Returns a dict of float statistics. With
     beyond_paper's flow cameras, the flow network's own loss is added (and is all there is in the
-    first cfg.flow_warmup steps); each part's gradients are guarded and clipped on their own."""
+    first cfg.flow_warmup steps); each part's gradients are guarded and clipped on their own, and
+    grad_norm is the first part's: the rest of the model's, or the flow's in its warm-up."""
     for group in optimizer.param_groups:  # --pretrained: its part at lr_scale (optimizer_groups)
         group["lr"] = lr_at(step, cfg) * group.get("lr_scale", 1.0)
     flow_net = getattr(unwrap(model), "flow", None)
