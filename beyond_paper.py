@@ -349,8 +349,8 @@ def flow_loss(flow_net, images):
     flows = flow_net(src, dst)[-len(FLOW_LEVEL_WEIGHTS):]
     loss = 0.0
     for weight, flow in zip(FLOW_LEVEL_WEIGHTS, flows):
-        factor = src.shape[-1] // flow.shape[-1]
-        s, d = (F.avg_pool2d(x, factor) if factor > 1 else x for x in (src, dst))
+        factor = src.shape[-1] // flow.shape[-1]  # flow (N, 2, h, w), h = H / factor
+        s, d = (F.avg_pool2d(x, factor) if factor > 1 else x for x in (src, dst))  # (N, 3, h, w)
         keep = inside(flow).to(flow.dtype)  # (N, h, w)
         error = ssim_l1(s, warp(d, flow))
         loss = loss + weight * (error * keep).sum() / keep.sum().clamp_min(1)
@@ -470,10 +470,10 @@ def weighted_median(values, weights):
     return v.gather(-1, index)[:, 0]
 
 
-def relative_pose(flow_ab, flow_ba, K, threshold=0.5):
-    """The pose of view b in view a's camera frame, X_b = R X_a + t with |t| = 1, from the
-    forward-backward consistent matches of the flows a -> b and b -> a (N, 2, H, W): 8-point,
-    then Levenberg-Marquardt (Cauchy scale 1/2 px). K (N, 3, 3) pixels, the same for both views
+def two_view_pose(flow_ab, flow_ba, K, threshold=0.5):
+    """The pose of view b in view a's camera frame, X_b = R X_a + t with |t| = 1 (a w2c, where
+    eval.relative_pose gives a c2w), from the forward-backward consistent matches of the flows
+    a -> b and b -> a (N, 2, H, W): 8-point, then Levenberg-Marquardt (Cauchy scale 1/2 px). K (N, 3, 3) pixels, the same for both views
     -> R (N, 3, 3), t (N, 3), the rays x_a, x_b (N, H W, 3), consistency weights (N, H W)."""
     w = consistent(flow_ab, flow_ba, threshold).flatten(1).to(K.dtype) + 1e-9  # never all 0
     x_a, x_b = pixel_rays(K, torch.zeros_like(flow_ab)), pixel_rays(K, flow_ab)
@@ -484,13 +484,13 @@ def relative_pose(flow_ab, flow_ba, K, threshold=0.5):
 
 def cameras_from_flows(forward, backward, K):
     """Every view's camera from the flows between view 0 and view v >= 1: its rotation and
-    direction by relative_pose; its distance from view 0 (view 1's set to 1) by the weighted median,
+    direction by two_view_pose; its distance from view 0 (view 1's set to 1) by the weighted median,
     over view 0's pixels triangulated from the pair (0, 1), of the scale s that best puts each on
     its ray in view v, x_v x (R_v X + s t_v) = 0 in least squares. forward, backward
     (B, V - 1, 2, H, W) pixels, view 0 -> v and v -> 0; K (B, 3, 3), every view's -> c2w
     (B, V, 4, 4) relative to view 0, float64."""
     B, n = forward.shape[:2]
-    solved = relative_pose(forward.flatten(0, 1).double(), backward.flatten(0, 1).double(),
+    solved = two_view_pose(forward.flatten(0, 1).double(), backward.flatten(0, 1).double(),
                            K.double().repeat_interleave(n, 0))
     R, t, x0, xv, w = (q.unflatten(0, (B, n)) for q in solved)  # (B, V - 1, ...)
     z0, z1 = depths_in_both(R[:, 0], t[:, 0], x0[:, 0], xv[:, 0])  # (B, H W): view 0's depths
