@@ -394,12 +394,18 @@ def depths_in_both(R, t, x0, x1):
 
 def eight_point(x0, x1, w):
     """Longuet-Higgins' 8-point algorithm, weighted: the essential matrix E with x1^T E x0 = 0 in
-    least squares, then its decomposition E = [t]_x R of the four that puts most weight in front
-    of both cameras (Hartley and Zisserman, "Multiple View Geometry", 9.6 and 11.1). Rays x0, x1
-    (N, M, 3), weights w (N, M) -> R (N, 3, 3), unit t (N, 3)."""
+    least squares (Hartley and Zisserman, "Multiple View Geometry", 11.1), decomposed by
+    decompose_essential. Rays x0, x1 (N, M, 3), weights w (N, M) -> R (N, 3, 3), unit t (N, 3)."""
     A = (x1[..., :, None] * x0[..., None, :]).flatten(-2)  # (N, M, 9): row-major E
     e = torch.linalg.eigh((A * w[..., None]).transpose(1, 2) @ A).eigenvectors[..., 0]  # (N, 9)
-    U, _, Vh = torch.linalg.svd(e.unflatten(-1, (3, 3)))
+    return decompose_essential(e.unflatten(-1, (3, 3)), x0, x1, w)
+
+
+def decompose_essential(E, x0, x1, w):
+    """Of the four poses with E = [t]_x R up to sign, the one that puts most weight in front of
+    both cameras (the cheirality test, Hartley and Zisserman 9.6). E (N, 3, 3), rays x0, x1
+    (N, M, 3), weights w (N, M) -> R (N, 3, 3), unit t (N, 3)."""
+    U, _, Vh = torch.linalg.svd(E)
     U = U * torch.linalg.det(U).sign()[:, None, None]  # proper rotations (E is up to sign)
     Vh = Vh * torch.linalg.det(Vh).sign()[:, None, None]
     turn = U.new_tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
@@ -473,12 +479,16 @@ def weighted_median(values, weights):
 def two_view_pose(flow_ab, flow_ba, K, threshold=0.5):
     """The pose of view b in view a's camera frame, X_b = R X_a + t with |t| = 1 (a w2c, where
     eval.relative_pose gives a c2w), from the forward-backward consistent matches of the flows
-    a -> b and b -> a (N, 2, H, W): 8-point, then Levenberg-Marquardt (Cauchy scale 1/2 px). K (N, 3, 3) pixels, the same for both views
-    -> R (N, 3, 3), t (N, 3), the rays x_a, x_b (N, H W, 3), consistency weights (N, H W)."""
+    a -> b and b -> a (N, 2, H, W): 8-point, Levenberg-Marquardt (Cauchy scale 1/2 px), the
+    cheirality test again. K (N, 3, 3) pixels, the same for both views -> R (N, 3, 3), t (N, 3),
+    the rays x_a, x_b (N, H W, 3), consistency weights (N, H W)."""
     w = consistent(flow_ab, flow_ba, threshold).flatten(1).to(K.dtype) + 1e-9  # never all 0
     x_a, x_b = pixel_rays(K, torch.zeros_like(flow_ab)), pixel_rays(K, flow_ab)
     R, t = eight_point(x_a, x_b, w)
     R, t = refine_pose(R, t, x_a, x_b, w, 0.5 / K[:, 0, 0])
+    # The Sampson distance is blind to E's sign, so the refinement may end at -t or at the
+    # twisted pair; the cheirality test picks again among the four poses of its E.
+    R, t = decompose_essential(skew(t) @ R, x_a, x_b, w)
     return R, t, x_a, x_b, w
 
 

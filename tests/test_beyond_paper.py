@@ -370,6 +370,20 @@ def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
     assert cauchy(Rr, tr) <= cauchy(R8, t8)
 
 
+def test_cheirality_picks_the_true_pose_among_the_four_of_an_essential_matrix():
+    """The Sampson distance cannot tell the four poses of E = [t]_x R up to sign apart: (R, -t)
+    and the twisted pair (R rotated half a turn about t, with t or -t). Whichever of them the
+    refinement ends at, decompose_essential gives back the pose with the points in front."""
+    x0, x1, R, t = synthetic_matches(noise=0.002)
+    w = torch.ones(1, x0.shape[1], dtype=torch.float64)
+    twisted = bp.axis_angle_rotation(torch.pi * t) @ R  # (1, 3, 3)
+    for Ra, ta in ((R, t), (R, -t), (twisted, t), (twisted, -t)):
+        z0, z1 = bp.depths_in_both(Ra, ta, x0, x1)
+        assert ((z0 > 0) & (z1 > 0)).all() == (Ra is R and ta is t)
+        Rd, td = bp.decompose_essential(bp.skew(ta) @ Ra, x0, x1, w)
+        assert torch.allclose(Rd, R, atol=1e-8) and torch.allclose(td, t, atol=1e-8)
+
+
 def test_warp_inside_and_consistency_follow_a_known_shift():
     """A flow of (+2, -1) px reads image(x + 2, y - 1); matches leaving the image are outside;
     a flow and its negative are consistent where both stay inside, a flow and itself are not."""
