@@ -441,30 +441,53 @@ def sampson(R, t, x0, x1):
     return (x1 * Ex0).sum(-1) / (den + 1e-12).sqrt()
 
 
-def refine_pose(R, t, x0, x1, w, scale, iterations=30):
-    """Levenberg-Marquardt on the Sampson distances (sampson), reweighted by a Cauchy loss of
-    the given scale (N,) so that wrong matches count little. Six parameters per pair, R' =
-    rot(omega) R and t' = (t + delta) / |t + delta|; a forward-difference Jacobian.
-    -> the refined R (N, 3, 3), unit t (N, 3)."""
-    apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, F.normalize(t + p[:, 3:], dim=-1))  # noqa
-    residual = lambda p: sampson(*apply(p), x0, x1)  # noqa: E731
-    p = R.new_zeros(len(R), 6)
-    damping = R.new_full((len(R),), 1e-3)
+def levenberg_marquardt(residual, n, w, scale, iterations=30):
+    """Levenberg-Marquardt from p = 0 on the residuals residual(p) (N, n) -> (N, M), each
+    reweighted by a Cauchy loss of the given scale (N,) so that wrong matches count little;
+    weights w (N, M), a forward-difference Jacobian; a step is taken only where it lowers the
+    cost. -> p (N, n)."""
+    p = w.new_zeros(len(w), n)
+    damping = w.new_full((len(w),), 1e-3)
     eps = 1e-6
-    steps = eps * torch.eye(6, dtype=p.dtype, device=p.device)  # one parameter each
+    steps = eps * torch.eye(n, dtype=p.dtype, device=p.device)  # one parameter each
     for _ in range(iterations):
         r = residual(p)  # (N, M)
         weights = w / (1 + (r / scale[:, None]) ** 2)
-        J = torch.stack([(residual(p + steps[k]) - r) / eps for k in range(6)], -1)  # (N, M, 6)
-        JtW = (J * weights[..., None]).transpose(1, 2)  # (N, 6, M)
-        H, g = JtW @ J, (JtW @ r[..., None])[..., 0]  # (N, 6, 6), (N, 6)
+        J = torch.stack([(residual(p + steps[k]) - r) / eps for k in range(n)], -1)  # (N, M, n)
+        JtW = (J * weights[..., None]).transpose(1, 2)  # (N, n, M)
+        H, g = JtW @ J, (JtW @ r[..., None])[..., 0]  # (N, n, n), (N, n)
         Hd = H + damping[:, None, None] * (torch.diag_embed(H.diagonal(dim1=1, dim2=2)) +
-                                           1e-9 * torch.eye(6, dtype=H.dtype, device=H.device))
+                                           1e-9 * torch.eye(n, dtype=H.dtype, device=H.device))
         trial = p - torch.linalg.solve(Hd, g)
         cost = lambda q: (weights * residual(q) ** 2).sum(-1)  # noqa: E731
         better = cost(trial) < cost(p)
         p = torch.where(better[:, None], trial, p)
         damping = torch.where(better, damping / 3, damping * 3)
+    return p
+
+
+def refine_pose(R, t, x0, x1, w, scale, iterations=30):
+    """Levenberg-Marquardt (levenberg_marquardt) on the Sampson distances (sampson) of the
+    matches x0 <-> x1 (N, M, 3), weights w (N, M), Cauchy scale (N,). Six parameters per pair,
+    R' = rot(omega) R and t' = (t + delta) / |t + delta|. -> the refined R (N, 3, 3), unit t
+    (N, 3)."""
+    apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, F.normalize(t + p[:, 3:], dim=-1))  # noqa
+    p = levenberg_marquardt(lambda q: sampson(*apply(q), x0, x1), 6, w, scale, iterations)
+    return apply(p)
+
+
+def register_view(R, t, X, x, w, scale, iterations=30):
+    """Perspective-n-point by Levenberg-Marquardt (levenberg_marquardt): the pose X_v = R X + t
+    (a w2c) that best projects the points X (N, M, 3) onto their rays x (N, M, 3) in view v, the
+    two reprojection errors of each point weighted by w (N, M), Cauchy scale (N,); R (N, 3, 3),
+    t (N, 3) the start. -> R (N, 3, 3), t (N, 3)."""
+    apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, t + p[:, 3:])  # noqa: E731
+
+    def residual(p):  # (N, 2 M): (x, y) of each point's projection less its ray's
+        Rp, tp = apply(p)
+        Y = X @ Rp.transpose(1, 2) + tp[:, None]  # (N, M, 3) in view v's frame
+        return (Y[..., :2] / Y[..., 2:].clamp_min(1e-6) - x[..., :2]).flatten(1)
+    p = levenberg_marquardt(residual, 6, w.repeat_interleave(2, -1), scale, iterations)
     return apply(p)
 
 
@@ -493,27 +516,31 @@ def two_view_pose(flow_ab, flow_ba, K, threshold=0.5):
 
 
 def cameras_from_flows(forward, backward, K):
-    """Every view's camera from the flows between view 0 and view v >= 1: its rotation and
-    direction by two_view_pose; its distance from view 0 (view 1's set to 1) by the weighted median,
-    over view 0's pixels triangulated from the pair (0, 1), of the scale s that best puts each on
-    its ray in view v, x_v x (R_v X + s t_v) = 0 in least squares. forward, backward
-    (B, V - 1, 2, H, W) pixels, view 0 -> v and v -> 0; K (B, 3, 3), every view's -> c2w
-    (B, V, 4, 4) relative to view 0, float64."""
+    """Every view's camera from the flows between view 0 and view v >= 1, incrementally as in
+    structure from motion: the pair (0, 1) by two_view_pose, view 1 at distance 1, and view 0's
+    pixels triangulated from it; each later view started at its own two_view_pose, scaled by the
+    weighted median over those points of the s that best puts each on its ray in view v,
+    x_v x (R_v X + s t_v) = 0 in least squares, then registered to them (register_view).
+    forward, backward (B, V - 1, 2, H, W) pixels, view 0 -> v and v -> 0; K (B, 3, 3), every
+    view's -> c2w (B, V, 4, 4) relative to view 0, float64."""
     B, n = forward.shape[:2]
+    K = K.double()
     solved = two_view_pose(forward.flatten(0, 1).double(), backward.flatten(0, 1).double(),
-                           K.double().repeat_interleave(n, 0))
+                           K.repeat_interleave(n, 0))
     R, t, x0, xv, w = (q.unflatten(0, (B, n)) for q in solved)  # (B, V - 1, ...)
     z0, z1 = depths_in_both(R[:, 0], t[:, 0], x0[:, 0], xv[:, 0])  # (B, H W): view 0's depths
     X = z0[..., None] * x0[:, 0]  # (B, H W, 3) in view 0's frame at the pair (0, 1)'s scale
     good = w[:, 0] * ((z0 > 0) & (z1 > 0))  # (B, H W)
-    scales = [torch.ones_like(z0[:, 0])]
-    for v in range(1, n):  # views 2..: s = -(p . q) / (q . q), p = x x R X, q = x x t
-        p = torch.cross(xv[:, v], X @ R[:, v].transpose(1, 2), dim=-1)  # (B, H W, 3)
-        q = torch.cross(xv[:, v], t[:, v, None].expand_as(p), dim=-1)
-        qq = (q * q).sum(-1)
-        s = -(p * q).sum(-1) / qq.clamp_min(1e-12)
-        scales.append(weighted_median(s, good * w[:, v] * qq + 1e-12).clamp_min(0))
-    w2c = nas3r.rigid(R, t * torch.stack(scales, 1)[..., None])  # (B, V - 1, 4, 4)
+    w2c = [nas3r.rigid(R[:, 0], t[:, 0])]
+    for v in range(1, n):  # views 2..: s = -(a . b) / (b . b), a = x x R X, b = x x t
+        a = torch.cross(xv[:, v], X @ R[:, v].transpose(1, 2), dim=-1)  # (B, H W, 3)
+        b = torch.cross(xv[:, v], t[:, v, None].expand_as(a), dim=-1)
+        bb = (b * b).sum(-1)
+        s = weighted_median(-(a * b).sum(-1) / bb.clamp_min(1e-12), good * w[:, v] * bb + 1e-12)
+        pose = register_view(R[:, v], s.clamp_min(0)[:, None] * t[:, v], X, xv[:, v],
+                             good * w[:, v], 0.5 / K[:, 0, 0])
+        w2c.append(nas3r.rigid(*pose))
+    w2c = torch.stack(w2c, 1)  # (B, V - 1, 4, 4)
     eye = torch.eye(4, dtype=w2c.dtype, device=w2c.device).expand(B, 1, 4, 4)
     return torch.cat([eye, invert_rigid(w2c)], 1)
 

@@ -370,6 +370,26 @@ def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
     assert cauchy(Rr, tr) <= cauchy(R8, t8)
 
 
+def test_registration_recovers_a_view_from_known_points_despite_outliers():
+    """register_view, from a start 3 degrees and 20 % of the distance off, brings a view's pose
+    back to within 0.1 degree and 1 % from noisy projections of known points, 10 % of them
+    wrong by about 6 degrees."""
+    x0, _, R, t = synthetic_matches()
+    X = x0 * torch.linspace(3, 9, x0.shape[1], dtype=torch.float64)[None, :, None]  # (1, M, 3)
+    x1 = (X @ R.transpose(1, 2) + t[:, None])  # the true projections, then noise and outliers
+    x1 = x1 / x1[..., 2:]
+    g = torch.Generator().manual_seed(1)
+    x1[..., :2] += 0.001 * torch.randn(x1[..., :2].shape, generator=g, dtype=torch.float64)
+    wrong = torch.rand(x1.shape[1], generator=g) < 0.1
+    x1[:, wrong, :2] += 0.1
+    w = torch.ones(1, X.shape[1], dtype=torch.float64)
+    R0 = bp.axis_angle_rotation(torch.tensor([[0.0, 0.05, 0.02]], dtype=torch.float64)) @ R
+    R1, t1 = bp.register_view(R0, 1.2 * t, X, x1, w, torch.tensor([0.002], dtype=torch.float64))
+    turn = R1[0].T @ R[0]
+    angle = torch.rad2deg(torch.acos(((turn.trace() - 1) / 2).clamp(-1, 1)))
+    assert angle < 0.1 and (t1 - t).norm() < 0.01 * t.norm()
+
+
 def test_cheirality_picks_the_true_pose_among_the_four_of_an_essential_matrix():
     """The Sampson distance cannot tell the four poses of E = [t]_x R up to sign apart: (R, -t)
     and the twisted pair (R rotated half a turn about t, with t or -t). Whichever of them the
