@@ -19,8 +19,9 @@ unless asked for, and every number it changes is reported beside the network's o
      2024) and FlowCam (Smith et al. 2023). The flow network (a PWC-Net) learns from its own
      photometric warp error (flow_loss, Monodepth2's SSIM + L1) beside the rendering loss; its
      forward-backward consistent matches give each pair's essential matrix (the 8-point
-     algorithm), refined by Levenberg-Marquardt on the Sampson distance; the context pair's
-     triangulation gives the other views' distances. No gradient passes through the solve: the
+     algorithm), refined by Levenberg-Marquardt on the Sampson distance; the other views are
+     registered by PnP to the context pair's triangulated points, as incremental structure from
+     motion does (COLMAP, Schoenberger and Frahm 2016). No gradient passes through the solve: the
      rendering loss teaches the depth and the Gaussians, the warp error the flow. At 64 px the
      camera head learnt no pose from the rendering loss, nor from the true poses as labels, while
      correspondence, each pixel finding its own match, is learnt in a few thousand steps. It
