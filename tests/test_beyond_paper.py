@@ -16,6 +16,7 @@ import torch
 
 import beyond_paper as bp
 import data
+import eval as ev
 import render
 from nas3r import NAS3R, NAS3RConfig, lift_depth
 
@@ -209,10 +210,8 @@ def turned(c2w, yaw_deg, direction_deg):
 
 def pose_error_deg(a, b):
     """Rotation angle between view 1's rotations and angle between its centres (degrees)."""
-    R = a[:, 1, :3, :3].transpose(-1, -2) @ b[:, 1, :3, :3]
-    rot = torch.rad2deg(torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
-    cos = torch.nn.functional.cosine_similarity(a[:, 1, :3, 3], b[:, 1, :3, 3], dim=-1)
-    return rot, torch.rad2deg(torch.acos(cos.clamp(-1, 1)))
+    return ev.rotation_error(a[:, 1, :3, :3], b[:, 1, :3, :3]), angle_deg(a[:, 1, :3, 3],
+                                                                          b[:, 1, :3, 3])
 
 
 def half_resolution_terms(x, K, c2w, n_planes=16):
@@ -326,9 +325,7 @@ def test_cameras_from_the_true_flows_are_the_true_cameras():
         backward = torch.stack([true_flow(batch, v, 0) for v in (1, 2)], 1)
         c2w = bp.cameras_from_flows(forward, backward, batch.K[:, 0])  # (1, 3, 4, 4)
         truth = batch.c2w.double()
-        turn = c2w[0, 1:, :3, :3].transpose(1, 2) @ truth[0, 1:, :3, :3]  # (2, 3, 3)
-        cos = ((turn.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
-        assert torch.rad2deg(torch.acos(cos)).max() < 0.1, name
+        assert ev.rotation_error(c2w[0, 1:, :3, :3], truth[0, 1:, :3, :3]).max() < 0.1, name
         assert angle_deg(c2w[0, 1:, :3, 3], truth[0, 1:, :3, 3]).max() < 0.1, name
         assert c2w[0, 1, :3, 3].norm() == pytest.approx(1.0)
         ratio = c2w[0, 2, :3, 3].norm() / (truth[0, 2, :3, 3].norm() / truth[0, 1, :3, 3].norm())
@@ -385,9 +382,7 @@ def test_registration_recovers_a_view_from_known_points_despite_outliers():
     w = torch.ones(1, X.shape[1], dtype=torch.float64)
     R0 = bp.axis_angle_rotation(torch.tensor([[0.0, 0.05, 0.02]], dtype=torch.float64)) @ R
     R1, t1 = bp.register_view(R0, 1.2 * t, X, x1, w, torch.tensor([0.002], dtype=torch.float64))
-    turn = R1[0].T @ R[0]
-    angle = torch.rad2deg(torch.acos(((turn.trace() - 1) / 2).clamp(-1, 1)))
-    assert angle < 0.1 and (t1 - t).norm() < 0.01 * t.norm()
+    assert ev.rotation_error(R1, R) < 0.1 and (t1 - t).norm() < 0.01 * t.norm()
 
 
 def test_cheirality_picks_the_true_pose_among_the_four_of_an_essential_matrix():
