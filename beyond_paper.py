@@ -26,6 +26,12 @@ unless asked for, and every number it changes is reported beside the network's o
      camera head learnt no pose from the rendering loss, nor from the true poses as labels, while
      correspondence, each pixel finding its own match, is learnt in a few thousand steps. It
      needs the intrinsics (NAS3R-I, --known-intrinsics true) or uses the predicted ones.
+     Two companions: --flow-scale-from-depth true sets the cameras' scale from view 0's
+     predicted depth (the weighted median of its ratio to the depth triangulated from the pair)
+     instead of a fixed context baseline, so the depth head predicts each room's shape, not
+     its scale; and train.py --flow-depth W adds flow_depth_loss, FlowMap's induced-flow term:
+     the context views' depth, with the flow cameras, must move each pixel to where the flow
+     network matches it.
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -59,6 +65,8 @@ class TinyScaleConfig:
     context_baseline: float = 0.0    # > 0: the context views' mean distance from view 0 is this
     flow_cameras: bool = False       # the cameras solved from a flow network's matches
     #                                  (FlowNet, flow_cameras) instead of the camera head's
+    flow_scale_from_depth: bool = False  # the flow cameras' scale from view 0's predicted depth
+    #                                  instead of from context_baseline
 
     def __post_init__(self):
         if self.correlation_radius < 0:
@@ -67,10 +75,16 @@ class TinyScaleConfig:
             raise ValueError(f"context_baseline: expected >= 0, got {self.context_baseline}")
         if self.correlation_symmetric and not self.correlation_radius:
             raise ValueError("correlation_symmetric: needs correlation_radius > 0")
+        if self.flow_scale_from_depth and not self.flow_cameras:
+            raise ValueError("flow_scale_from_depth: needs flow_cameras")
 
     @property
     def active(self):
         return self.correlation_radius > 0 or self.context_baseline > 0 or self.flow_cameras
+
+
+# the measures that change what the network computes but none of its weights (train.py --init)
+WEIGHTLESS_MEASURES = ("correlation_symmetric", "context_baseline", "flow_scale_from_depth")
 
 
 def build_model(config, tiny=None):
@@ -215,8 +229,9 @@ class TinyScaleNAS3R(nas3r.NAS3R):
         out = super().predict(images, n_context, intrinsics)
         if self.flow is None or images.shape[1] < 2:
             return out
-        c2w = flow_cameras(self.flow, images, out.K)  # (B, V, 4, 4)
-        if self.tiny.context_baseline > 0:
+        depth0 = out.depth[:, 0].detach() if self.tiny.flow_scale_from_depth else None
+        c2w = flow_cameras(self.flow, images, out.K, depth0)  # (B, V, 4, 4)
+        if self.tiny.context_baseline > 0 and depth0 is None:
             c2w = normalise_baseline(c2w, n_context, self.tiny.context_baseline)
         finite = torch.isfinite(c2w).flatten(1).all(1)[:, None, None, None]  # (B, 1, 1, 1)
         c2w = torch.where(finite, c2w, out.c2w.detach())
@@ -516,14 +531,16 @@ def two_view_pose(flow_ab, flow_ba, K, threshold=0.5):
     return R, t, x_a, x_b, w
 
 
-def cameras_from_flows(forward, backward, K):
+def cameras_from_flows(forward, backward, K, depth0=None):
     """Every view's camera from the flows between view 0 and view v >= 1, incrementally as in
     structure from motion: the pair (0, 1) by two_view_pose, view 1 at distance 1, and view 0's
     pixels triangulated from it; each later view started at its own two_view_pose, scaled by the
     weighted median over those points of the s that best puts each on its ray in view v,
     x_v x (R_v X + s t_v) = 0 in least squares, then registered to them (register_view).
     forward, backward (B, V - 1, 2, H, W) pixels, view 0 -> v and v -> 0; K (B, 3, 3), every
-    view's -> c2w (B, V, 4, 4) relative to view 0, float64."""
+    view's -> c2w (B, V, 4, 4) relative to view 0, float64. With depth0 (B, H W), view 0's
+    predicted depth, every translation is scaled instead by the weighted median of depth0 over the
+    triangulated depths, so that the cameras' scale is the depth's."""
     B, n = forward.shape[:2]
     K = K.double()
     solved = two_view_pose(forward.flatten(0, 1).double(), backward.flatten(0, 1).double(),
@@ -532,6 +549,9 @@ def cameras_from_flows(forward, backward, K):
     z0, z1 = depths_in_both(R[:, 0], t[:, 0], x0[:, 0], xv[:, 0])  # (B, H W): view 0's depths
     X = z0[..., None] * x0[:, 0]  # (B, H W, 3) in view 0's frame at the pair (0, 1)'s scale
     good = w[:, 0] * ((z0 > 0) & (z1 > 0))  # (B, H W)
+    if depth0 is not None:  # the pair's scale from the predicted depth
+        scale = weighted_median(depth0.double() / z0.clamp_min(1e-9), good + 1e-12)  # (B,)
+        X, t = X * scale[:, None, None], t * scale[:, None, None]
     w2c = [nas3r.rigid(R[:, 0], t[:, 0])]
     for v in range(1, n):  # views 2..: s = -(a . b) / (b . b), a = x x R X, b = x x t
         a = torch.cross(xv[:, v], X @ R[:, v].transpose(1, 2), dim=-1)  # (B, H W, 3)
@@ -547,17 +567,62 @@ def cameras_from_flows(forward, backward, K):
 
 
 @torch.no_grad()
-def flow_cameras(flow_net, images, K):
+def flow_cameras(flow_net, images, K, depth0=None):
     """The cameras of cameras_from_flows, from the flow network's flows between view 0 and every
     other view. Each view's camera reads its own image and views 0 and 1 only, so no target
-    reaches a context output. No gradient. images (B, V, 3, H, W), K (B, V, 3, 3) pixels ->
-    c2w (B, V, 4, 4) relative to view 0, view 1 at distance 1, images' dtype."""
+    reaches a context output. No gradient. images (B, V, 3, H, W), K (B, V, 3, 3) pixels;
+    depth0 (B, H, W) or None (cameras_from_flows) -> c2w (B, V, 4, 4) relative to view 0, view 1
+    at distance 1 or at the scale of depth0, images' dtype."""
     B, V = images.shape[:2]
     a = images[:, :1].expand(-1, V - 1, -1, -1, -1).flatten(0, 1)  # (B (V - 1), 3, H, W)
     b = images[:, 1:].flatten(0, 1)
     forward, backward = (f.unflatten(0, (B, V - 1)) for f in
                          (flow_net(a, b)[-1], flow_net(b, a)[-1]))  # (B, V - 1, 2, H, W)
-    return cameras_from_flows(forward, backward, K[:, 0]).to(images.dtype)
+    depth0 = None if depth0 is None else depth0.flatten(1)  # (B, H W)
+    return cameras_from_flows(forward, backward, K[:, 0], depth0).to(images.dtype)
+
+
+def induced_flow(points, K, c2w):
+    """The flow from each pixel to where its 3D point lands in another camera, and the point's
+    z-depth there. points (N, H, W, 3) world, pixel-aligned in their own view (nas3r.lift_depth);
+    K (N, 3, 3) pixels and c2w (N, 4, 4) of the other camera -> flow (N, 2, H, W) pixels (x, y),
+    z (N, H, W)."""
+    H, W = points.shape[1:3]
+    w2c = invert_rigid(c2w)
+    X = torch.einsum("nij,nhwj->nhwi", w2c[:, :3, :3], points) + w2c[:, None, None, :3, 3]
+    z = X[..., 2]  # (N, H, W)
+    uv = torch.einsum("nij,nhwj->nhwi", K[:, :2], X) / z.clamp_min(1e-6)[..., None]  # (N, H, W, 2)
+    u = torch.arange(W, device=points.device, dtype=points.dtype) + 0.5
+    v = torch.arange(H, device=points.device, dtype=points.dtype)[:, None] + 0.5
+    return torch.stack([uv[..., 0] - u, uv[..., 1] - v], 1), z
+
+
+def flow_depth_loss(flow_net, images, depth, K, c2w, middle=None):
+    """The depth's induced-flow term (train.py --flow-depth W, FlowMap's loss, Smith et al. 2024):
+    each context view's depth, lifted with the flow cameras, must move its pixels where the flow
+    network moves them in its partner context view (view 1 for view 0, view 0 for the others),
+    on the forward-backward consistent pixels; a Charbonnier distance in pixels. The flow and
+    the cameras are fixed, so only the depth learns from it, and only its shape: the gradient
+    that would scale each scene's depth as a whole is taken out (the scale is the cameras').
+    With middle, where the cameras' scale is the depth's (flow_scale_from_depth), that free scale
+    is held there instead: + (log of each scene's geometric-mean depth / middle)^2.
+    images (B, V, 3, H, W); depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) the prediction's
+    -> 0-dim."""
+    B, Vc, H, W = depth.shape
+    log_scale = depth.log().mean((1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
+    gauge = 0.0 if middle is None else (log_scale - math.log(middle)).square().mean()
+    depth = depth * (log_scale.detach() - log_scale).exp()  # the same values
+    partner = [1] + [0] * (Vc - 1)
+    with torch.no_grad():
+        a, b = images[:, :Vc].flatten(0, 1), images[:, partner].flatten(0, 1)  # (B Vc, 3, H, W)
+        forward, backward = flow_net(a, b)[-1], flow_net(b, a)[-1]  # (B Vc, 2, H, W)
+        keep = consistent(forward, backward)  # (B Vc, H, W)
+    points = nas3r.lift_depth(depth, K[:, :Vc], c2w[:, :Vc].detach()).flatten(0, 1)
+    flow, z = induced_flow(points, K[:, partner].flatten(0, 1), c2w[:, partner].flatten(0, 1)
+                           .detach())  # (B Vc, 2, H, W), (B Vc, H, W)
+    keep = (keep & (z.detach() > 0)).to(depth.dtype)
+    error = ((flow - forward).square().sum(1) + 1e-6).sqrt()
+    return (error * keep).sum() / keep.sum().clamp_min(1) + gauge
 
 
 # ----------------------------------------------------------------------------- a diagnostic

@@ -101,6 +101,8 @@ class TrainConfig:
     #                                  run); optimiser and schedule start afresh
     flow_warmup: int = 0             # --flow-cameras: the first this many steps train the flow
     #                                  network alone (its cameras are noise until it has learnt)
+    flow_depth: float = 0.0          # --flow-cameras: weight of the depth's induced-flow term
+    #                                  (beyond_paper.flow_depth_loss); 0: off, as in the paper
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -117,7 +119,7 @@ class TrainConfig:
     def __post_init__(self):
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr", "pretrained_lr")
-        at_least_zero = ("ramp_steps", "flow_warmup", "stop_step", "max_minutes",
+        at_least_zero = ("ramp_steps", "flow_warmup", "flow_depth", "stop_step", "max_minutes",
                          "warmup_steps", "val_every", "lpips_weight", "weight_decay", "threads")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
@@ -269,6 +271,9 @@ def check_config(cfg, model_cfg, tiny):
     if cfg.flow_warmup and not tiny.flow_cameras:
         raise ValueError(f"--flow-warmup: trains the flow network of --flow-cameras true, which "
                          f"is off, got --flow-warmup {cfg.flow_warmup}")
+    if cfg.flow_depth and not tiny.flow_cameras:
+        raise ValueError(f"--flow-depth: compares the depth with the flow network of "
+                         f"--flow-cameras true, which is off, got --flow-depth {cfg.flow_depth}")
     if cfg.oracle and cfg.oracle not in beyond_paper.ORACLE_PARTS:
         raise ValueError(f"--oracle: expected one of {beyond_paper.ORACLE_PARTS} or nothing, "
                          f"got {cfg.oracle!r}")
@@ -777,6 +782,13 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
             terms = supervised_loss(out, batch)
             loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
         stats["psnr"] = -10 * math.log10(max(mse.item(), 1e-10))
+        if cfg.flow_depth:  # beyond the paper: the depth against the flow network's matches
+            net = unwrap(model)
+            middle = ((net.config.near + net.config.far) / 2 if net.tiny.flow_scale_from_depth
+                      else None)  # the depth's sigmoid is steepest there
+            term = beyond_paper.flow_depth_loss(flow_net, batch.images, out.depth, out.K, out.c2w,
+                                                middle)
+            loss, stats["flow_depth_loss"] = loss + cfg.flow_depth * term, term.item()
     if flow_net is not None:  # beyond the paper: the flow network behind the cameras
         flow_term = beyond_paper.flow_loss(flow_net, batch.images)
         loss, stats["flow_loss"] = loss + flow_term, flow_term.item()
@@ -906,11 +918,13 @@ def load_checkpoint(path, model, optimizer, stream, cfgs):
 
 def init_weights(path, model, cfgs):
     """Load a checkpoint's weights into a new run's model (--init): its model configuration must
-    be this run's."""
+    be this run's, but for the tiny-scale measures that hold no weights (WEIGHTLESS_MEASURES)."""
     state = read_checkpoint(path, "--init")
     _, model_cfg, tiny = cfgs
+    weighted = lambda measures: {k: v for k, v in measures.items()  # noqa: E731
+                                 if k not in beyond_paper.WEIGHTLESS_MEASURES}
     if (state["model_config"] != dataclasses.asdict(model_cfg)
-            or state.get("tiny_scale_config", {}) != dataclasses.asdict(tiny)):
+            or weighted(state.get("tiny_scale_config", {})) != weighted(dataclasses.asdict(tiny))):
         raise ValueError(f"--init {path}: trained with another model configuration; pass the "
                          f"flags it was trained with")
     model.load_state_dict(state["model"])
@@ -1154,9 +1168,11 @@ def log_line(step, window, skipped, stream, t_start, first, end, cfg, log):
     eta = elapsed / max(1, step - first) * (end - step)
     row = {"step": step, "lr": lr_at(step - 1, cfg), "loss": mean("loss"), "psnr": mean("psnr"),
            "grad_norm": mean("grad_norm"), "skipped": skipped, "ms": ms}
-    flow = f"flow loss {mean('flow_loss'):.5f} | " if "flow_loss" in kept[0] else ""
-    if flow:
-        row["flow_loss"] = mean("flow_loss")
+    flow = ""
+    for key, name in (("flow_loss", "flow loss"), ("flow_depth_loss", "flow depth")):
+        if key in kept[0]:
+            row[key] = mean(key)
+            flow += f"{name} {row[key]:.5f} | "
     log(f"step {step:6d}/{end} | lr {row['lr']:.2e} | loss {row['loss']:.5f} | "
         f"psnr {row['psnr']:5.2f} | {flow}gnorm {row['grad_norm']:6.3f} | skipped {skipped} "
         f"(scenes {stream.n_skipped}) | {ms:5.0f} ms/step | eta {format_eta(eta)}")

@@ -135,7 +135,8 @@ def test_cost_volume_reaches_the_patch_tokens_and_the_camera_tokens(config):
 @pytest.mark.parametrize("changes,match", [
     (dict(correlation_radius=-1), "correlation_radius"),
     (dict(context_baseline=-1.0), "context_baseline"),
-    (dict(correlation_symmetric=True), "correlation_symmetric")])
+    (dict(correlation_symmetric=True), "correlation_symmetric"),
+    (dict(flow_scale_from_depth=True), "flow_scale_from_depth")])
 def test_bad_measure_config_raises_a_clear_value_error(changes, match):
     with pytest.raises(ValueError, match=match):
         bp.TinyScaleConfig(**changes)
@@ -317,7 +318,8 @@ def angle_deg(a, b):
 def test_cameras_from_the_true_flows_are_the_true_cameras():
     """Flows that the true depth and cameras imply (occluded pixels fail the forward-backward
     test by themselves) give back every view's rotation and direction, and the target's distance
-    relative to the context pair's, of three procedural rooms at gaps 5, 10, 15."""
+    relative to the context pair's, of three procedural rooms at gaps 5, 10, 15; given view 0's
+    true depth, the true translations themselves, scale and all."""
     ds = data.ProceduralDataset("val", kind="room", n_scenes=3)
     for name, entry in data.make_eval_index(ds, (5, 10, 15), 1).items():
         batch = data.make_batch([ds.scene(ds.find(name), entry["context"] + entry["target"])], 2)
@@ -331,6 +333,9 @@ def test_cameras_from_the_true_flows_are_the_true_cameras():
         ratio = c2w[0, 2, :3, 3].norm() / (truth[0, 2, :3, 3].norm() / truth[0, 1, :3, 3].norm())
         assert ratio == pytest.approx(1.0, abs=1e-3), name
         assert torch.equal(c2w[0, 0], torch.eye(4, dtype=c2w.dtype))
+        depth0 = batch.depth[:, 0].flatten(1)  # (1, H W)
+        scaled = bp.cameras_from_flows(forward, backward, batch.K[:, 0], depth0)
+        assert torch.allclose(scaled[0, 1:, :3, 3], truth[0, 1:, :3, 3], atol=1e-3), name
 
 
 def synthetic_matches(n=300, seed=0, noise=0.0, outliers=0.0):
@@ -450,16 +455,69 @@ def test_flow_loss_prefers_the_true_shift_and_teaches_the_flow_network():
     assert losses[-1] < 0.9 * losses[0], losses
 
 
-@pytest.mark.parametrize("n_context", [2, 3])
-def test_flow_cameras_replace_the_camera_heads_and_keep_targets_out_of_the_context(n_context):
+def test_induced_flow_of_a_sideways_step_is_focal_times_step_over_depth():
+    """A camera 0.5 to the right of view 0, all points 4 deep, focal 10 px: every pixel moves
+    10 x 0.5 / 4 = 1.25 px to the left and none up or down, and stays 4 deep."""
+    K = render.intrinsics(*torch.tensor([10.0, 10.0, 4.0, 3.0]).split(1))  # (1, 3, 3)
+    points = lift_depth(torch.full((1, 1, 6, 8), 4.0), K[:, None], torch.eye(4)[None, None])
+    c2w = torch.eye(4)[None].clone()
+    c2w[0, 0, 3] = 0.5
+    flow, z = bp.induced_flow(points[:, 0], K, c2w)
+    assert torch.allclose(flow[:, 0], torch.tensor(-1.25)) and flow[:, 1].abs().max() < 1e-6
+    assert torch.allclose(z, torch.tensor(4.0))
+
+
+def true_flow_net(batch):
+    """A stand-in for FlowNet: the true flows (true_flow) between the views of batch's one scene
+    that it is given, as the last of a one-level list."""
+    def view(image):
+        return next(v for v in range(batch.images.shape[1])
+                    if torch.equal(batch.images[0, v], image))
+    return lambda a, b: [torch.cat([true_flow(batch, view(x), view(y)) for x, y in zip(a, b)])]
+
+
+def test_flow_depth_loss_vanishes_at_the_true_depth_and_pulls_a_wrong_one_back():
+    """With the true flows and cameras the induced-flow term is about 0 at the true depth; at the
+    depth 1.5 times too far it is over a pixel, and at a depth halfway to a constant its gradient
+    points back to the truth; it never pulls on the depth's scale as a whole, unless given a
+    middle, towards which it then pulls the scale with (log ratio)^2."""
+    ds = data.ProceduralDataset("val", kind="room", n_scenes=1)
+    name, entry = next(iter(data.make_eval_index(ds, (10,), 1).items()))
+    batch = data.make_batch([ds.scene(ds.find(name), entry["context"] + entry["target"])], 2)
+    loss = lambda d, middle=None: bp.flow_depth_loss(true_flow_net(batch),  # noqa: E731
+                                                     batch.images, d, batch.K, batch.c2w, middle)
+    truth = batch.depth[:, :2]  # (1, 2, H, W)
+    assert loss(truth) < 0.005
+    assert loss(1.5 * truth) > 1.0
+    for wrong in (1.5 * truth, (truth + truth.mean()) / 2):
+        wrong.requires_grad_()
+        loss(wrong).backward()
+        along_scale = (wrong.grad * wrong).sum() / (wrong.grad.norm() * wrong.norm())
+        assert abs(along_scale) < 1e-4
+    assert (wrong.grad * (wrong - truth)).sum() / (wrong.grad.norm() * (wrong - truth).norm()) > 0.3
+    wrong = truth.clone().requires_grad_()
+    held = loss(wrong, middle=2 * truth.log().mean().exp().item())  # twice its geometric mean
+    held.backward()
+    assert held.item() == pytest.approx(math.log(2) ** 2, abs=0.005)
+    assert (wrong.grad * wrong).sum() < 0  # a step down the gradient scales the depth up
+
+
+@pytest.mark.parametrize("n_context,from_depth", [(2, False), (3, False), (2, True)])
+def test_flow_cameras_replace_the_camera_heads_and_keep_targets_out_of_the_context(n_context,
+                                                                                   from_depth):
     """With flow_cameras the model's cameras are flow_cameras' (the Gaussians lifted with them),
-    and new target images leave every context output, cameras included, as it was."""
-    model = make_model(context_baseline=0.5, flow_cameras=True)
+    at the fixed baseline or at the scale of view 0's depth, and new target images leave every
+    context output, cameras included, as it was."""
+    model = make_model(context_baseline=0.5, flow_cameras=True, flow_scale_from_depth=from_depth)
     x = images(V=4)
     K = render.intrinsics(*torch.tensor([40.0, 40.0, W / 2, H / 2]).split(1)).expand(2, 4, 3, 3)
     with torch.no_grad():
         a = model(x, n_context, K)
-        expected = bp.normalise_baseline(bp.flow_cameras(model.flow, x, a.K), n_context, 0.5)
+        if from_depth:
+            expected = bp.flow_cameras(model.flow, x, a.K, a.depth[:, 0])
+            assert not torch.allclose(expected, bp.flow_cameras(model.flow, x, a.K))
+        else:
+            expected = bp.normalise_baseline(bp.flow_cameras(model.flow, x, a.K), n_context, 0.5)
         y = x.clone()
         y[:, n_context:] = torch.rand_like(y[:, n_context:])
         b = model(y, n_context, K)
@@ -469,4 +527,5 @@ def test_flow_cameras_replace_the_camera_heads_and_keep_targets_out_of_the_conte
     for name in ("depth", "means", "scales", "opacities", "sh"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     assert torch.equal(a.c2w[:, :n_context], b.c2w[:, :n_context])
-    assert (a.c2w[:, n_context:] - b.c2w[:, n_context:]).abs().max() > 1e-5  # it has teeth
+    baseline = a.c2w[:, 1, :3, 3].norm(dim=-1).min()  # the scale, fixed or the depth's
+    assert (a.c2w[:, n_context:] - b.c2w[:, n_context:]).abs().max() > 1e-5 * baseline  # teeth

@@ -162,6 +162,8 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--n-context", "1"], "--context-baseline"),
     (["--oracle", "poses"], "--oracle"),
     (["--flow-warmup", "100"], "--flow-warmup"),
+    (["--flow-depth", "0.1"], "--flow-depth"),
+    (["--flow-depth=-1"], "--flow-depth: expected >= 0"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
 ])
 def test_bad_flags_are_refused_in_one_line(argv, message, capsys):
@@ -355,9 +357,12 @@ def test_supervised_steps_lower_the_pose_and_depth_terms(tmp_path):
 
 
 def test_init_starts_from_a_checkpoint_of_the_same_model(tmp_path):
+    """--init loads the weights of a run of the same model, where a measure without weights
+    (here the context baseline) may differ; another depth is refused."""
     train.main(MICRO + ["--out_dir", str(tmp_path / "a"), "--max_steps", "2"])
     train.main(MICRO + ["--out_dir", str(tmp_path / "b"), "--max_steps", "1", "--lr", "1e-12",
-                        "--init", str(tmp_path / "a" / "ckpt.pt"), "--supervised", "true"])
+                        "--init", str(tmp_path / "a" / "ckpt.pt"), "--supervised", "true",
+                        "--context_baseline", "0.5"])
     a = torch.load(tmp_path / "a" / "ckpt.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "b" / "ckpt.pt", weights_only=True)["model"]
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)  # a negligible step from a
@@ -398,10 +403,12 @@ def test_oracle_runs_say_so_and_record_it(tmp_path, capsys):
 def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path):
     """--flow-cameras true --flow-warmup 1: the first step moves the flow network's weights and
     nothing else, the second the depth and Gaussian heads too; the camera head, whose cameras
-    the flow's replace, never. The flow loss is logged, and validation runs on the checkpoint."""
+    the flow's replace, never. The flow loss and, after the warm-up, the depth's induced-flow
+    term (--flow-depth, its scale held with --flow-scale-from-depth) are logged, and validation
+    runs on the checkpoint."""
     argv = MICRO + ["--out_dir", str(tmp_path), "--flow_cameras", "true", "--context_baseline",
                     "0.5", "--known_intrinsics", "true", "--flow_warmup", "1", "--lr", "1e-3",
-                    "--warmup_steps", "0"]
+                    "--warmup_steps", "0", "--flow_depth", "0.1", "--flow_scale_from_depth", "true"]
     cfg, model_cfg, tiny = train.parse_args(argv)
     torch.manual_seed(0)
     model = beyond_paper.build_model(model_cfg, tiny)
@@ -416,9 +423,11 @@ def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path
     assert math.isnan(first["psnr"]) and first["flow_loss"] == pytest.approx(first["loss"])
     second = train.train_step(model, optimizer, stream.next(1), None, cfg, 1)
     assert moved("depth_head.") and moved("gaussian_head.") and not moved("camera_head.")
-    assert math.isfinite(second["psnr"]) and second["loss"] > second["flow_loss"]
+    assert math.isfinite(second["psnr"]) and "flow_depth_loss" not in first
+    assert second["loss"] > second["flow_loss"] + 0.1 * second["flow_depth_loss"] > 0
     train.main(argv + ["--max_steps", "2", "--log_every", "1", "--val_every", "2",
                        "--val_scenes", "1"])
     history = torch.load(tmp_path / "ckpt.pt", weights_only=True)["history"]
     assert [h["flow_loss"] > 0 for h in history if "loss" in h] == [True, True]
+    assert ["flow_depth_loss" in h for h in history if "loss" in h] == [False, True]
     assert [h["val"]["auc@20"] is not None for h in history if "val" in h] == [True]
