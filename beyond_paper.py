@@ -31,7 +31,8 @@ unless asked for, and every number it changes is reported beside the network's o
      instead of a fixed context baseline, so the depth head predicts each room's shape, not
      its scale; and train.py --flow-depth W adds flow_depth_loss, FlowMap's induced-flow term:
      the context views' depth, with the flow cameras, must move each pixel to where the flow
-     network matches it.
+     network matches it. The term teaches the depth's shape only; with the scale from the depth
+     it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
