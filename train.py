@@ -900,12 +900,18 @@ def read_checkpoint(path, flag="--ckpt"):
     return state
 
 
+def saved_measures(state):
+    """A checkpoint's tiny-scale measures, those added since it was written at their defaults."""
+    return {**dataclasses.asdict(beyond_paper.TinyScaleConfig()),
+            **state.get("tiny_scale_config", {})}
+
+
 def load_checkpoint(path, model, optimizer, stream, cfgs):
     """Restore a run in place; returns (step, history)."""
     state = read_checkpoint(path, "--resume")
     _, model_cfg, tiny = cfgs
     if (state["model_config"] != dataclasses.asdict(model_cfg)
-            or state.get("tiny_scale_config") != dataclasses.asdict(tiny)):
+            or saved_measures(state) != dataclasses.asdict(tiny)):
         raise ValueError(f"--resume: {path} was trained with another model configuration; "
                          f"pass the same flags, or another --out-dir")
     unwrap(model).load_state_dict(state["model"])
@@ -924,7 +930,7 @@ def init_weights(path, model, cfgs):
     weighted = lambda measures: {k: v for k, v in measures.items()  # noqa: E731
                                  if k not in beyond_paper.WEIGHTLESS_MEASURES}
     if (state["model_config"] != dataclasses.asdict(model_cfg)
-            or weighted(state.get("tiny_scale_config", {})) != weighted(dataclasses.asdict(tiny))):
+            or weighted(saved_measures(state)) != weighted(dataclasses.asdict(tiny))):
         raise ValueError(f"--init {path}: trained with another model configuration; pass the "
                          f"flags it was trained with")
     model.load_state_dict(state["model"])

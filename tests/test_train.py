@@ -130,6 +130,12 @@ def test_resume_refuses_a_missing_or_different_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="another model configuration"):
         train.main(MICRO + ["--out_dir", str(tmp_path), "--resume", "true", "--max_steps", "2",
                             "--dec_depth", "3"])
+    # a checkpoint written before a measure existed resumes with that measure at its default
+    state = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    del state["tiny_scale_config"]["flow_scale_from_depth"]
+    torch.save(state, tmp_path / "ckpt.pt")
+    train.main(MICRO + ["--out_dir", str(tmp_path), "--resume", "true", "--max_steps", "2"])
+    assert torch.load(tmp_path / "ckpt.pt", weights_only=True)["step"] == 2
 
 
 def test_ddp_two_processes_end_in_sync(tmp_path):
