@@ -489,12 +489,12 @@ def test_flow_depth_loss_vanishes_at_the_true_depth_and_pulls_a_wrong_one_back()
     truth = batch.depth[:, :2]  # (1, 2, H, W)
     assert loss(truth) < 0.005
     assert loss(1.5 * truth) > 1.0
-    for wrong in (1.5 * truth, (truth + truth.mean()) / 2):
+    cosine = lambda a, b: (a * b).sum() / (a.norm() * b.norm())  # noqa: E731
+    for wrong in (1.5 * truth, (truth + truth.mean()) / 2):  # too far; halfway to a constant
         wrong.requires_grad_()
         loss(wrong).backward()
-        along_scale = (wrong.grad * wrong).sum() / (wrong.grad.norm() * wrong.norm())
-        assert abs(along_scale) < 1e-4
-    assert (wrong.grad * (wrong - truth)).sum() / (wrong.grad.norm() * (wrong - truth).norm()) > 0.3
+        assert abs(cosine(wrong.grad, wrong)) < 1e-4  # no pull on the scale as a whole
+    assert cosine(wrong.grad, wrong - truth) > 0.3  # halfway: a step down goes back to the truth
     wrong = truth.clone().requires_grad_()
     held = loss(wrong, middle=2 * truth.log().mean().exp().item())  # twice its geometric mean
     held.backward()
