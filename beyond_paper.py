@@ -476,18 +476,27 @@ def levenberg_marquardt(residual, n, w, scale, iterations=30):
         Hd = H + damping[:, None, None] * (torch.diag_embed(H.diagonal(dim1=1, dim2=2)) +
                                            1e-9 * torch.eye(n, dtype=H.dtype, device=H.device))
         trial = p - torch.linalg.solve(Hd, g)
-        cost = lambda q: (weights * residual(q) ** 2).sum(-1)  # noqa: E731
-        better = cost(trial) < cost(p)
+        better = (weights * residual(trial) ** 2).sum(-1) < (weights * r ** 2).sum(-1)
         p = torch.where(better[:, None], trial, p)
         damping = torch.where(better, damping / 3, damping * 3)
     return p
 
 
+def heaviest(w, *points, floor=1e-6):
+    """The matches whose weight is above floor, the rest dropped, so that the solvers below sum
+    over them only: per row the k heaviest, k the most that any row has (at least 1). w (N, M),
+    points (N, M, C) each -> w (N, k) and the points (N, k, C)."""
+    k = max(int((w > floor).sum(-1).max()), 1)
+    w, index = w.topk(k, -1)  # (N, k)
+    return w, [x.gather(1, index[..., None].expand(-1, -1, x.shape[-1])) for x in points]
+
+
 def refine_pose(R, t, x0, x1, w, scale, iterations=30):
     """Levenberg-Marquardt (levenberg_marquardt) on the Sampson distances (sampson) of the
-    matches x0 <-> x1 (N, M, 3), weights w (N, M), Cauchy scale (N,). Six parameters per pair,
-    R' = rot(omega) R and t' = (t + delta) / |t + delta|. -> the refined R (N, 3, 3), unit t
-    (N, 3)."""
+    matches x0 <-> x1 (N, M, 3), weights w (N, M), Cauchy scale (N,), over the matches of
+    non-negligible weight (heaviest). Six parameters per pair, R' = rot(omega) R and
+    t' = (t + delta) / |t + delta|. -> the refined R (N, 3, 3), unit t (N, 3)."""
+    w, (x0, x1) = heaviest(w, x0, x1)
     apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, F.normalize(t + p[:, 3:], dim=-1))  # noqa
     p = levenberg_marquardt(lambda q: sampson(*apply(q), x0, x1), 6, w, scale, iterations)
     return apply(p)
@@ -496,8 +505,10 @@ def refine_pose(R, t, x0, x1, w, scale, iterations=30):
 def register_view(R, t, X, x, w, scale, iterations=30):
     """Perspective-n-point by Levenberg-Marquardt (levenberg_marquardt): the pose X_v = R X + t
     (a w2c) that best projects the points X (N, M, 3) onto their rays x (N, M, 3) in view v, the
-    two reprojection errors of each point weighted by w (N, M), Cauchy scale (N,); R (N, 3, 3),
-    t (N, 3) the start. -> R (N, 3, 3), t (N, 3)."""
+    two reprojection errors of each point weighted by w (N, M), Cauchy scale (N,), over the
+    points of non-negligible weight (heaviest); R (N, 3, 3), t (N, 3) the start. -> R (N, 3, 3),
+    t (N, 3)."""
+    w, (X, x) = heaviest(w, X, x)
     apply = lambda p: (axis_angle_rotation(p[:, :3]) @ R, t + p[:, 3:])  # noqa: E731
 
     def residual(p):  # (N, 2 M): (x, y) of each point's projection less its ray's

@@ -372,6 +372,31 @@ def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
     assert cauchy(Rr, tr) <= cauchy(R8, t8)
 
 
+def test_the_solvers_drop_only_matches_without_weight():
+    """heaviest keeps, per row, every match above the floor (rows padded with their lightest),
+    so a weighted sum over the matches is unchanged; and the refinement of a pair gives the same
+    pose whether wrong matches of weight 0 are there or not, wherever they sit in the rows."""
+    w = torch.tensor([[0.0, 2.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 3.0]], dtype=torch.float64)
+    points = torch.arange(30, dtype=torch.float64).reshape(2, 5, 3)
+    kept, (chosen,) = bp.heaviest(w, points)
+    assert kept.shape == (2, 2) and torch.equal(kept, torch.tensor([[2.0, 1.0], [3.0, 0.0]]).double())
+    assert torch.equal((kept[..., None] * chosen).sum(1), (w[..., None] * points).sum(1))
+    x0, x1, R, t = synthetic_matches(noise=0.002)
+    M = x0.shape[1]
+    g = torch.Generator().manual_seed(2)
+    junk = lambda: torch.cat([torch.rand(1, M, 2, generator=g, dtype=torch.float64) - 0.5,  # noqa
+                              torch.ones(1, M, 1, dtype=torch.float64)], -1)
+    order = torch.randperm(2 * M, generator=g)  # the matches and as many wrong ones, shuffled
+    w = torch.cat([torch.ones(1, M), torch.zeros(1, M)], 1).double()[:, order]
+    a0, a1 = (torch.cat([x, junk()], 1)[:, order] for x in (x0, x1))
+    start = bp.axis_angle_rotation(torch.tensor([[0.0, 0.03, 0.0]], dtype=torch.float64)) @ R
+    scale = torch.tensor([0.005], dtype=torch.float64)
+    R_all, t_all = bp.refine_pose(start, t, a0, a1, w, scale)
+    R_in, t_in = bp.refine_pose(start, t, x0, x1, torch.ones(1, M, dtype=torch.float64), scale)
+    assert torch.allclose(R_all, R_in, atol=1e-9) and torch.allclose(t_all, t_in, atol=1e-9)
+    assert ev.rotation_error(R_in, R) < 0.2
+
+
 def test_registration_recovers_a_view_from_known_points_despite_outliers():
     """register_view, from a start 3 degrees and 20 % of the distance off, brings a view's pose
     back to within 0.1 degree and 1 % from noisy projections of known points, 10 % of them
