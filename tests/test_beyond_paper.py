@@ -379,7 +379,7 @@ def test_the_solvers_drop_only_matches_without_weight():
     w = torch.tensor([[0.0, 2.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 3.0]], dtype=torch.float64)
     points = torch.arange(30, dtype=torch.float64).reshape(2, 5, 3)
     kept, (chosen,) = bp.heaviest(w, points)
-    assert kept.shape == (2, 2) and torch.equal(kept, torch.tensor([[2.0, 1.0], [3.0, 0.0]]).double())
+    assert torch.equal(kept, torch.tensor([[2.0, 1.0], [3.0, 0.0]], dtype=torch.float64))
     assert torch.equal((kept[..., None] * chosen).sum(1), (w[..., None] * points).sum(1))
     x0, x1, R, t = synthetic_matches(noise=0.002)
     M = x0.shape[1]
