@@ -794,9 +794,10 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
         loss, stats["flow_loss"] = loss + flow_term, flow_term.item()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    flow_params = set(flow_net.parameters()) if flow_net is not None else set()
-    parts = [[p for p in model.parameters() if p.requires_grad and p not in flow_params],
-             list(flow_params)]
+    flow_params = list(flow_net.parameters()) if flow_net is not None else []
+    in_flow = {id(p) for p in flow_params}  # a list keeps the order (a set's is by address)
+    parts = [[p for p in model.parameters() if p.requires_grad and id(p) not in in_flow],
+             flow_params]
     results = [guard_and_clip(params, cfg) for params in parts if any(p.grad is not None
                                                                       for p in params)]
     if any(ok for ok, _ in results):

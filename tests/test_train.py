@@ -90,12 +90,20 @@ def losses_of(history):
     return [(h["step"], h["loss"]) for h in history if "loss" in h]
 
 
-def test_resume_reproduces_the_uninterrupted_run(tmp_path):
-    """Stop at step 3 (checkpoint), resume to 6: the same losses as one run of 6 steps."""
-    common = ["--max_steps", "6", "--log_every", "1", "--ckpt_every", "100", "--warmup_steps", "2"]
-    train.main(MICRO + common + ["--out_dir", str(tmp_path / "a")])
-    train.main(MICRO + common + ["--out_dir", str(tmp_path / "b"), "--stop_step", "3"])
-    train.main(MICRO + common + ["--out_dir", str(tmp_path / "b"), "--resume", "true"])
+FLOW = ["--flow_cameras", "true", "--context_baseline", "0.5", "--known_intrinsics", "true",
+        "--flow_warmup", "1", "--lr", "1e-3", "--flow_depth", "0.1", "--flow_scale_from_depth",
+        "true"]  # beyond the paper: flow cameras, one step of the flow network alone
+
+
+@pytest.mark.parametrize("measures", [[], FLOW], ids=["camera head", "flow cameras"])
+def test_resume_reproduces_the_uninterrupted_run(tmp_path, measures):
+    """Stop at step 3 (checkpoint), resume to 6: the same losses as one run of 6 steps; with the
+    flow cameras too, whose two parameter groups are clipped in a fixed order."""
+    common = MICRO + measures + ["--max_steps", "6", "--log_every", "1", "--ckpt_every", "100",
+                                 "--warmup_steps", "2"]
+    train.main(common + ["--out_dir", str(tmp_path / "a")])
+    train.main(common + ["--out_dir", str(tmp_path / "b"), "--stop_step", "3"])
+    train.main(common + ["--out_dir", str(tmp_path / "b"), "--resume", "true"])
     load = lambda run: torch.load(tmp_path / run / "ckpt.pt", weights_only=True)
     a, b = load("a"), load("b")
     assert len(losses_of(a["history"])) == 6
@@ -412,9 +420,7 @@ def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path
     the flow's replace, never. The flow loss and, after the warm-up, the depth's induced-flow
     term (--flow-depth, its scale held with --flow-scale-from-depth) are logged, and validation
     runs on the checkpoint."""
-    argv = MICRO + ["--out_dir", str(tmp_path), "--flow_cameras", "true", "--context_baseline",
-                    "0.5", "--known_intrinsics", "true", "--flow_warmup", "1", "--lr", "1e-3",
-                    "--warmup_steps", "0", "--flow_depth", "0.1", "--flow_scale_from_depth", "true"]
+    argv = MICRO + FLOW + ["--out_dir", str(tmp_path), "--warmup_steps", "0"]
     cfg, model_cfg, tiny = train.parse_args(argv)
     torch.manual_seed(0)
     model = beyond_paper.build_model(model_cfg, tiny)
