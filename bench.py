@@ -224,13 +224,13 @@ def bench_training_render(args):
         _row(f"training regime, SH degree {degree}", r)
 
 
-def time_forward(model, images, reps, sync, backward=True):
-    """Median forward (and backward) wall time in ms of model(images, n_context=2)."""
+def time_forward(model, images, reps, sync, backward=True, K=None):
+    """Median forward (and backward) wall time in ms of model(images, n_context=2, K)."""
     forward, back = [], []
     for _ in range(reps + 1):  # the first run warms up
         sync()
         t0 = time.perf_counter()
-        out = model(images, n_context=2)
+        out = model(images, n_context=2, intrinsics=K)
         sync()
         t1 = time.perf_counter()
         if backward:
@@ -243,9 +243,10 @@ def time_forward(model, images, reps, sync, backward=True):
 
 
 def bench_model(args):
-    """The tiny run's model (with beyond_paper.py's measures) and the plain NAS3R at the same
-    size: forward + backward in training mode and the forward in evaluation mode (which must
-    cost the same: model.eval() runs nothing extra), B = 4, V = 3 at 64^2; the test-time bundle
+    """The tiny run's model (with beyond_paper.py's measures, flow cameras among them, given
+    the intrinsics of a 60-degree view) and the plain NAS3R at the same size: forward + backward
+    in training mode and the forward in evaluation mode (which must cost the same: model.eval()
+    runs nothing extra), B = 4, V = 3 at 64^2; the test-time bundle
     adjustment's time beside them; and the full-scale presets' parameters and 2-view GMac
     beside the paper's Tab. "Inference efficiency"."""
     import beyond_paper
@@ -255,15 +256,19 @@ def bench_model(args):
     images = torch.rand(4, 3, 3, 64, 64, device=device)  # (B, V, 3, H, W)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     tiny = nas3r.PRESETS["tiny"]
+    fov = torch.full((4,), math.radians(60.0), device=device)
     print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64, times in ms")
-    for name, measures in (("tiny run (beyond_paper measures)", train.TINY_MEASURES),
-                           ("tiny, plain NAS3R", beyond_paper.TinyScaleConfig())):
+    for name, (_, overrides, measures) in (("tiny run (beyond_paper measures)",
+                                            train.PRESETS["tiny"]),
+                                           ("tiny, plain NAS3R", (None, {}, train.PAPER))):
         torch.manual_seed(0)
-        model = beyond_paper.build_model(tiny, measures).to(device)
+        config = dataclasses.replace(tiny, **overrides)
+        model = beyond_paper.build_model(config, measures).to(device)
+        K = nas3r.intrinsics_from_fov(fov, (64, 64), 3) if config.known_intrinsics else None
         n = sum(p.numel() for p in model.parameters()) / 1e6
-        fwd, bwd = time_forward(model.train(), images, args.reps or 5, sync)
+        fwd, bwd = time_forward(model.train(), images, args.reps or 5, sync, K=K)
         with torch.no_grad():
-            eval_fwd, _ = time_forward(model.eval(), images, args.reps or 5, sync, backward=False)
+            eval_fwd, _ = time_forward(model.eval(), images, args.reps or 5, sync, False, K)
         print(f"{name:34s} {n:.2f} M parameters: train forward {fwd:7.1f}, backward {bwd:7.1f}"
               f" | eval forward {eval_fwd:7.1f}", flush=True)
     with torch.no_grad():

@@ -952,10 +952,13 @@ def load_checkpoint(path, device):
 
 
 @torch.no_grad()
-def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
+def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36, fov=None):
     """Your own photos (2 or more, resized and centre-cropped to image_size, default the model's):
-    every image is a context view. Writes gaussians.ply, transforms.json, cameras.png, depth.png
-    and flythrough.gif into out_dir. Returns the model output."""
+    every image is a context view. A checkpoint with known intrinsics needs fov, the field of
+    view in degrees across the cropped image's larger side, for every view's K
+    (nas3r.intrinsics_from_fov); any other predicts its own K and refuses one. Writes
+    gaussians.ply, transforms.json, cameras.png, depth.png and flythrough.gif into out_dir.
+    Returns the model output."""
     image_size = tuple(image_size or model.config.image_size)
     scene = data.load_image_folder(folder, image_size)
     sizes = sorted({tuple(iio.improps(f).shape[1::-1]) for f in data.image_files(folder)})
@@ -964,14 +967,19 @@ def reconstruct_images(model, folder, out_dir, image_size=None, gif_frames=36):
           f"{image_size[1]} x {image_size[0]} (the model's input)", flush=True)
     if len(scene) < 2:
         raise ValueError(f"--images {folder}: expected at least 2 images, found {len(scene)}")
-    if model.config.known_intrinsics:
-        raise ValueError(f"--ckpt: a NAS3R-I checkpoint (known_intrinsics) needs each view's "
-                         f"intrinsics, which --images {folder} has none of; evaluate it with "
-                         f"--data on a data set with cameras")
+    if model.config.known_intrinsics and fov is None:
+        raise ValueError(f"--ckpt: a checkpoint with known intrinsics (NAS3R-I, flow cameras) "
+                         f"needs the photos' field of view, which --images {folder} does not "
+                         f"give: pass --fov DEGREES")
+    if fov is not None and not model.config.known_intrinsics:
+        raise ValueError(f"--fov: this checkpoint predicts its own intrinsics (no known "
+                         f"intrinsics); leave --fov {fov} out")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     images = scene.images.to(next(model.parameters()).device)  # (V, 3, H, W)
-    out, _ = run_model(model, images[None], len(scene))
+    K = None if fov is None else nas3r.intrinsics_from_fov(
+        torch.tensor([math.radians(fov)], device=images.device), image_size, len(scene))
+    out, _ = run_model(model, images[None], len(scene), K)  # K (1, V, 3, 3) or None
     write_ply(out_dir / "gaussians.ply", out.means[0], out.quats[0], out.scales[0],
               out.opacities[0], out.sh[0])
     names = [p.name for p in sorted(Path(folder).iterdir())
@@ -1057,6 +1065,9 @@ def parse_args(argv=None):
     add_flag(g, "--batch-size", type=int, default=8, help="scenes per forward pass")
     g = p.add_argument_group("outputs")
     add_flag(g, "--images", help="a folder of your own photos (>= 2): reconstruct, no metrics")
+    add_flag(g, "--fov", type=float, help="--images: the photos' field of view in degrees, "
+             "across the larger side as cropped, for checkpoints with known intrinsics (flow "
+             "cameras, NAS3R-I); the others predict their own")
     add_flag(g, "--image-size", type=int, nargs=2, metavar=("H", "W"),
              help="input size (default: the model's config.image_size)")
     add_flag(g, "--n-figures", type=int, default=4, help="scenes that get pictures")
@@ -1071,6 +1082,8 @@ def parse_args(argv=None):
                                                           "threads") else 1
         if value is not None and value < least:
             p.error(f"--{name.replace('_', '-')}: expected >= {least}, got {value}")
+    if args.fov is not None and not 0 < args.fov < 180:
+        p.error(f"--fov: expected degrees in (0, 180), got {args.fov}")
     if any(g < 1 for g in args.gaps):
         p.error(f"--gaps: expected frame gaps >= 1, got {args.gaps}")
     if args.n_context is not None and not 2 <= args.n_context <= 10:
@@ -1110,7 +1123,7 @@ def main(argv=None):
                                   f"--overwrite true or another --out")
     image_size = tuple(args.image_size or model.config.image_size)
     if args.images:
-        reconstruct_images(model, args.images, out_dir, image_size, args.gif_frames)
+        reconstruct_images(model, args.images, out_dir, image_size, args.gif_frames, args.fov)
         say(f"wrote gaussians.ply, transforms.json, cameras.png, depth.png, flythrough.gif to "
             f"{out_dir}")
         return

@@ -61,7 +61,8 @@ import render
 
 @dataclass
 class TrainConfig:
-    """One training run. The defaults are the tiny run (procedural rooms on a 2-core CPU)."""
+    """One training run. The defaults are the paper's training on procedural rooms on a 2-core
+    CPU (--preset tiny_camera_head); PRESETS change some of them."""
     model: str = "tiny"              # NAS3R preset (nas3r.PRESETS); its fields are flags too
     # data
     data: str = "procedural"         # "procedural", or a pixelSplat chunk root (train/, test/)
@@ -141,8 +142,17 @@ class TrainConfig:
                                  f"got {getattr(self, name)!r}")
 
 
-# The paper's full-scale runs beside the CPU demo: (TrainConfig, NAS3RConfig overrides,
-# beyond_paper.TinyScaleConfig). Only the tiny run uses measures beyond the paper.
+# The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
+# a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.21), and
+# "tiny_camera_head" the paper's camera head with the cost volume (--correlation-radius 0
+# --context-baseline 0 is then the paper's model).
+def tiny_run(**changes):
+    """A tiny run with flow cameras: the flow network alone for flow_warmup steps, then all of
+    it with the induced-flow term; no curriculum (the flow learns from every gap), lr 1e-3."""
+    return TrainConfig(**{**dict(curriculum="none", lr=1e-3, flow_depth=0.1), **changes})
+
+
 def paper_run(name, **changes):
     """A full-scale run with the authors' schedule: paper curriculum, 2000 warm-up steps."""
     base = dict(model="vggt", data="data/re10k", curriculum="paper", batch_size=10,
@@ -155,8 +165,14 @@ GPU = {"grad_checkpoint": True, "bf16": True}
 PAPER = beyond_paper.TinyScaleConfig()  # none of the tiny scale's measures
 TINY_MEASURES = beyond_paper.TinyScaleConfig(correlation_radius=8, correlation_symmetric=True,
                                              context_baseline=0.5)
+FLOW_MEASURES = dataclasses.replace(TINY_MEASURES, flow_cameras=True, flow_scale_from_depth=True)
+KNOWN_K = {"known_intrinsics": True}  # the flow cameras are solved with the data's intrinsics
 PRESETS = {
-    "tiny": (TrainConfig(), {}, TINY_MEASURES),
+    "tiny": (tiny_run(flow_warmup=1500, max_steps=2000, val_every=250), KNOWN_K,
+             FLOW_MEASURES),  # the demo, at most 15 minutes
+    "tiny_long": (tiny_run(flow_warmup=5000, max_steps=9000, max_minutes=0.0, ckpt_every=250,
+                           out_dir="runs/tiny_long"), KNOWN_K, FLOW_MEASURES),  # assets/tiny.pt
+    "tiny_camera_head": (TrainConfig(out_dir="runs/tiny_camera_head"), {}, TINY_MEASURES),
     "re10k": (paper_run("re10k"), GPU, PAPER),
     "re10k_mast3r": (paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
                                batch_size=16, max_steps=300_000, lr=5e-5), GPU, PAPER),

@@ -95,6 +95,8 @@ def test_eval_bad_photo_folders(checkpoint, tmp_path):
 def test_eval_and_bench_refuse_bad_arguments(checkpoint, tmp_path):
     one_line_error(run(ROOT / "eval.py", "--ckpt", checkpoint, "--n-scenes", "0"), 2,
                    "--n-scenes", "expected >= 1")
+    one_line_error(run(ROOT / "eval.py", "--ckpt", checkpoint, "--fov", "180"), 2,
+                   "--fov", "expected degrees in (0, 180)")
     one_line_error(run(ROOT / "eval.py", "--ckpt", checkpoint, "--data", tmp_path / "nowhere"),
                    1, "--data", "no such folder")
     one_line_error(run(ROOT / "bench.py", "--only", "teleport"), 2, "--only", "invalid choice")

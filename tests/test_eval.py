@@ -607,11 +607,12 @@ def test_many_view_index_and_all_pairs_auc(checkpoint, tmp_path, capsys):
 def test_nas3r_i_end_to_end(tmp_path, capsys):
     """NAS3R-I: train.py --known-intrinsics true trains with the data's K, eval.py evaluates with
     it; the output focal is the given one, a different K changes the depth, and a folder of
-    photos (no intrinsics) is refused by name."""
-    micro = ["--correlation-radius", "0", "--context-baseline", "0", "--image-size", "32,32",
-             "--enc-dim", "32", "--enc-heads", "2", "--enc-depth", "1", "--dec-dim", "32",
-             "--dec-heads", "2", "--dpt-hooks", "0,1,1,1", "--batch-size", "2",
-             "--val-every", "0", "--threads", "1"]
+    photos (no intrinsics) is refused by name without --fov and reconstructed with it, with the
+    focal of that field of view (32 px / (2 tan 30 degrees) at 60)."""
+    micro = ["--preset", "tiny_camera_head", "--correlation-radius", "0", "--context-baseline",
+             "0", "--image-size", "32,32", "--enc-dim", "32", "--enc-heads", "2", "--enc-depth",
+             "1", "--dec-dim", "32", "--dec-heads", "2", "--dpt-hooks", "0,1,1,1",
+             "--batch-size", "2", "--val-every", "0", "--threads", "1"]
     run = tmp_path / "run"
     train.main(micro + ["--out-dir", str(run), "--max-steps", "2", "--known-intrinsics", "true"])
     ev.main(["--ckpt", str(run / "ckpt.pt"), "--n-scenes", "2", "--gaps", "4", "--n-targets", "1",
@@ -631,9 +632,13 @@ def test_nas3r_i_end_to_end(tmp_path, capsys):
     photos.mkdir()
     for i in range(2):
         iio.imwrite(photos / f"{i}.png", (batch.images[0, i].permute(1, 2, 0) * 255).byte().numpy())
-    with pytest.raises(ValueError, match="--ckpt: a NAS3R-I checkpoint"):
+    with pytest.raises(ValueError, match="pass --fov DEGREES"):
         ev.main(["--ckpt", str(run / "ckpt.pt"), "--images", str(photos), "--out",
                  str(tmp_path / "mine")])
+    ev.main(["--ckpt", str(run / "ckpt.pt"), "--images", str(photos), "--out",
+             str(tmp_path / "mine"), "--fov", "60", "--gif-frames", "2"])
+    frames = json.loads((tmp_path / "mine" / "transforms.json").read_text())["frames"]
+    assert [f["fl_x"] for f in frames] == pytest.approx([16 / math.tan(math.radians(30))] * 2)
 
 
 def test_each_evaluation_writes_a_folder_of_its_own(checkpoint, tmp_path, capsys):
@@ -690,6 +695,9 @@ def test_cli_reconstructs_your_own_photos(checkpoint, tmp_path):
         assert (out / name).stat().st_size > 0, name
     frames = json.loads((out / "transforms.json").read_text())["frames"]
     assert [f["file_path"] for f in frames] == ["a.png", "b.png"]
+    with pytest.raises(ValueError, match="--fov: this checkpoint predicts its own intrinsics"):
+        ev.main(["--ckpt", str(checkpoint), "--images", str(photos), "--out", str(out),
+                 "--overwrite", "true", "--fov", "60"])
 
 
 def test_missing_inputs_are_clear_errors(checkpoint, tmp_path):

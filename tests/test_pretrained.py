@@ -283,8 +283,8 @@ def test_the_position_table_resizes_bicubically_and_passes_through_at_its_own_gr
     assert tokens.shape == (2, 4 * 6, 32)
 
 
-PRETRAINED_RUN = ["--model", "vggt", "--image_size", "32,48", "--patch_size", "8",
-                  "--correlation_radius", "0", "--context_baseline", "0",
+PRETRAINED_RUN = ["--preset", "tiny_camera_head", "--model", "vggt", "--image_size", "32,48",
+                  "--patch_size", "8", "--correlation_radius", "0", "--context_baseline", "0",
                   "--enc_dim", "32", "--enc_depth", "1", "--enc_heads", "2",
                   "--enc_registers", "2", "--enc_pos_table", "3", "--dec_dim", "32",
                   "--dec_depth", "2", "--dec_heads", "2", "--n_registers", "2",

@@ -21,8 +21,8 @@ import render
 import train
 
 ROOT = Path(__file__).resolve().parent.parent
-MICRO = ["--correlation_radius", "0", "--correlation_symmetric", "false",
-         "--context_baseline", "0", "--image_size", "32,32",
+MICRO = ["--preset", "tiny_camera_head", "--correlation_radius", "0",
+         "--correlation_symmetric", "false", "--context_baseline", "0", "--image_size", "32,32",
          "--enc_dim", "32", "--enc_heads", "2", "--enc_depth", "1",
          "--dec_dim", "32", "--dec_heads", "2", "--dec_depth", "2", "--dpt_hooks", "0,1,1,1",
          "--dpt_layer_dims", "8,16,32,32", "--dpt_features", "16", "--dpt_hidden", "8",
@@ -39,10 +39,11 @@ def micro_run(tmp_path, *extra):
 
 
 
-def test_tiny_preset_lowers_the_loss():
-    """30 steps of the tiny preset on one batch lower its photometric loss."""
+def test_camera_head_preset_lowers_the_loss():
+    """30 steps of the tiny camera-head preset on one batch lower its photometric loss."""
     torch.manual_seed(0)
-    cfg, model_cfg, tiny = train.parse_args(["--lr", "1e-3", "--warmup-steps", "0"])
+    cfg, model_cfg, tiny = train.parse_args(["--preset", "tiny_camera_head", "--lr", "1e-3",
+                                             "--warmup-steps", "0"])
     model = beyond_paper.build_model(model_cfg, tiny)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
     train_set = train.make_datasets(cfg, model_cfg.image_size)
@@ -175,8 +176,9 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--correlation-radius", "-2"], "correlation_radius"),
     (["--n-context", "1"], "--context-baseline"),
     (["--oracle", "poses"], "--oracle"),
-    (["--flow-warmup", "100"], "--flow-warmup"),
-    (["--flow-depth", "0.1"], "--flow-depth"),
+    (["--preset", "tiny_camera_head", "--flow-warmup", "100"], "--flow-warmup"),
+    (["--flow-cameras", "false"], "flow_scale_from_depth: needs flow_cameras"),
+    (["--preset", "tiny_camera_head", "--flow-depth", "0.1"], "--flow-depth"),
     (["--flow-depth=-1"], "--flow-depth: expected >= 0"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
 ])
@@ -205,10 +207,12 @@ def test_flags_override_only_what_is_given():
                                              "--enc_layerscale", "0.5", "--dpt-hooks", "0,1,1,1"])
     assert cfg.lr == 1e-3 and cfg.batch_size == train.TrainConfig().batch_size
     assert model_cfg.dec_layerscale is None and model_cfg.enc_layerscale == 0.5
-    assert model_cfg.dpt_hooks == (0, 1, 1, 1) and tiny == train.TINY_MEASURES
-    assert train.parse_args([])[1] == nas3r.PRESETS["tiny"]
+    assert model_cfg.dpt_hooks == (0, 1, 1, 1) and tiny == train.FLOW_MEASURES
+    assert train.parse_args([])[1] == dataclasses.replace(nas3r.PRESETS["tiny"],
+                                                          known_intrinsics=True)
     # --correlation-radius 0 takes the symmetric cost volume with it, unless that is given too
-    plain = train.parse_args(["--correlation-radius", "0", "--context-baseline", "0"])[2]
+    plain = train.parse_args(["--preset", "tiny_camera_head", "--correlation-radius", "0",
+                              "--context-baseline", "0"])[2]
     assert plain == beyond_paper.TinyScaleConfig() and not plain.active
     with pytest.raises(SystemExit):
         train.parse_args(["--correlation-radius", "0", "--correlation-symmetric", "true"])
@@ -221,7 +225,10 @@ def test_every_preset_builds_its_config(preset):
     assert cfg.beta1 == 0.9 and cfg.beta2 == 0.95 and cfg.weight_decay == 0.05
     assert cfg.lpips_weight == 0.05 and cfg.grad_clip == 0.5
     assert train.make_sampler(cfg).n_context == cfg.n_context
-    if preset != "tiny":  # the paper's full-scale runs: nothing beyond the paper
+    if preset.startswith("tiny"):  # 64 px, the measures of the tiny scale
+        assert model_cfg.image_size == (64, 64) and tiny.correlation_radius == 8
+        assert tiny.flow_cameras == model_cfg.known_intrinsics == (cfg.flow_depth > 0)
+    else:  # the paper's full-scale runs: nothing beyond the paper
         assert model_cfg == dataclasses.replace(nas3r.PRESETS[cfg.model], **train.PRESETS[preset][1])
         assert cfg.curriculum == "paper" and cfg.warmup_steps == 2000 and not tiny.active
 
@@ -443,3 +450,18 @@ def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path
     assert [h["flow_loss"] > 0 for h in history if "loss" in h] == [True, True]
     assert ["flow_depth_loss" in h for h in history if "loss" in h] == [False, True]
     assert [h["val"]["auc@20"] is not None for h in history if "val" in h] == [True]
+
+
+def test_the_shipped_checkpoint_is_the_long_preset():
+    """assets/tiny.pt is `python train.py --preset tiny_long` to its end: its recorded model,
+    measures and training fields are the preset's, apart from bookkeeping (where it wrote, how
+    often it reported, its threads) and the LPIPS weight, which a machine without the LPIPS
+    files records as 0 (train.py says so at start)."""
+    ckpt = torch.load(ROOT / "assets" / "tiny.pt", weights_only=True)
+    cfg, model_cfg, tiny = train.parse_args(["--preset", "tiny_long"])
+    skip = {"out_dir", "resume", "threads", "log_every", "val_every", "ckpt_every", "device",
+            "lpips_weight"}
+    fields_of = lambda config: {k: v for k, v in config.items() if k not in skip}  # noqa: E731
+    assert fields_of(ckpt["train_config"]) == fields_of(dataclasses.asdict(cfg))
+    assert ckpt["model_config"] == dataclasses.asdict(model_cfg)
+    assert ckpt["tiny_scale_config"] == dataclasses.asdict(tiny) and ckpt["step"] == cfg.max_steps
