@@ -1,6 +1,7 @@
 """train.py: NAS3R's self-supervised training, from a CPU demo to the paper's full scale.
 
-    python train.py                                  # tiny run: procedural rooms, 64^2, CPU
+    python train.py                                  # tiny demo: procedural rooms, 64^2, CPU
+    python train.py --preset tiny_long               # assets/tiny.pt: about 3 h on 2 cores
     python train.py --max-steps 2000 --lr 3e-4       # any field below is a flag
     torchrun --nproc_per_node 8 train.py --preset re10k --data data/re10k
 
@@ -22,8 +23,9 @@ translation), from scratch or from a self-supervised checkpoint (--init RUN/ckpt
 paper's runs with priors (load_pretrained: its key maps print what loads), that part at 0.1x lr.
 
 Every field of TrainConfig, NAS3RConfig and beyond_paper.TinyScaleConfig is a flag (--max-steps
-or --max_steps), with its comment as help (python train.py --help). The tiny run switches on
-beyond_paper.py's measures for the tiny scale and says so at start; the paper's presets do not.
+or --max_steps), with its comment as help (python train.py --help). The tiny runs switch on
+beyond_paper.py's measures for the tiny scale (the demo and tiny_long its flow cameras) and say so
+at start; the paper's presets do not.
 Checkpoints are written atomically to out_dir/ckpt.pt, and --resume true continues exactly.
 Validation runs eval.py on the latest checkpoint in a process of its own (train.py does not import
 the evaluation module), on procedural "val" scenes, never on the test scenes eval.py reports.
@@ -168,7 +170,7 @@ TINY_MEASURES = beyond_paper.TinyScaleConfig(correlation_radius=8, correlation_s
 FLOW_MEASURES = dataclasses.replace(TINY_MEASURES, flow_cameras=True, flow_scale_from_depth=True)
 KNOWN_K = {"known_intrinsics": True}  # the flow cameras are solved with the data's intrinsics
 PRESETS = {
-    "tiny": (tiny_run(flow_warmup=1500, max_steps=2000, val_every=250), KNOWN_K,
+    "tiny": (tiny_run(flow_warmup=1200, max_steps=1500, min_lr_ratio=0.3, val_every=300), KNOWN_K,
              FLOW_MEASURES),  # the demo, at most 15 minutes
     "tiny_long": (tiny_run(flow_warmup=5000, max_steps=9000, max_minutes=0.0, ckpt_every=250,
                            out_dir="runs/tiny_long"), KNOWN_K, FLOW_MEASURES),  # assets/tiny.pt
