@@ -246,9 +246,9 @@ def bench_model(args):
     """The tiny run's model (with beyond_paper.py's measures, flow cameras among them, given
     the intrinsics of a 60-degree view) and the plain NAS3R at the same size: forward + backward
     in training mode and the forward in evaluation mode (which must cost the same: model.eval()
-    runs nothing extra), B = 4, V = 3 at 64^2; the test-time bundle
-    adjustment's time beside them; and the full-scale presets' parameters and 2-view GMac
-    beside the paper's Tab. "Inference efficiency"."""
+    runs nothing extra), B = 4, V = 3 at 64^2; the test-time bundle adjustment's time beside
+    them; and the full-scale presets' parameters and 2-view GMac beside the paper's Tab.
+    "Inference efficiency"."""
     import beyond_paper
     import train
     torch.set_num_threads(args.threads)

@@ -146,7 +146,7 @@ class TrainConfig:
 
 # The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
 # a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
-# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.21), and
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.22), and
 # "tiny_camera_head" the paper's camera head with the cost volume (--correlation-radius 0
 # --context-baseline 0 is then the paper's model).
 def tiny_run(**changes):
@@ -168,7 +168,7 @@ PAPER = beyond_paper.TinyScaleConfig()  # none of the tiny scale's measures
 TINY_MEASURES = beyond_paper.TinyScaleConfig(correlation_radius=8, correlation_symmetric=True,
                                              context_baseline=0.5)
 FLOW_MEASURES = dataclasses.replace(TINY_MEASURES, flow_cameras=True, flow_scale_from_depth=True)
-KNOWN_K = {"known_intrinsics": True}  # the flow cameras are solved with the data's intrinsics
+KNOWN_K = {"known_intrinsics": True}  # NAS3R-I; the flow cameras are solved with these too
 PRESETS = {
     "tiny": (tiny_run(flow_warmup=1200, max_steps=1500, min_lr_ratio=0.3, val_every=300), KNOWN_K,
              FLOW_MEASURES),  # the demo, at most 15 minutes
@@ -180,7 +180,7 @@ PRESETS = {
                                batch_size=16, max_steps=300_000, lr=5e-5), GPU, PAPER),
     "dl3dv": (paper_run("dl3dv", data="data/dl3dv"), GPU, PAPER),
     "re10k_10view": (paper_run("re10k_10view", n_context=10, batch_size=2), GPU, PAPER),
-    "re10k_intrinsics": (paper_run("re10k_intrinsics"), {**GPU, "known_intrinsics": True}, PAPER),
+    "re10k_intrinsics": (paper_run("re10k_intrinsics"), {**GPU, **KNOWN_K}, PAPER),
 }
 
 
