@@ -256,7 +256,8 @@ def bench_model(args):
     images = torch.rand(4, 3, 3, 64, 64, device=device)  # (B, V, 3, H, W)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     tiny = nas3r.PRESETS["tiny"]
-    fov = torch.full((4,), math.radians(60.0), device=device)
+    B, V, _, H, W = images.shape
+    fov = torch.full((B,), math.radians(60.0), device=device)
     print("\nmodel: B = 4, V = 3 (2 context + 1 target), 64 x 64, times in ms")
     for name, (_, overrides, measures) in (("tiny run (beyond_paper measures)",
                                             train.PRESETS["tiny"]),
@@ -264,7 +265,7 @@ def bench_model(args):
         torch.manual_seed(0)
         config = dataclasses.replace(tiny, **overrides)
         model = beyond_paper.build_model(config, measures).to(device)
-        K = nas3r.intrinsics_from_fov(fov, (64, 64), 3) if config.known_intrinsics else None
+        K = nas3r.intrinsics_from_fov(fov, (H, W), V) if config.known_intrinsics else None
         n = sum(p.numel() for p in model.parameters()) / 1e6
         fwd, bwd = time_forward(model.train(), images, args.reps or 5, sync, K=K)
         with torch.no_grad():
