@@ -1086,6 +1086,15 @@ def format_eta(seconds):
         else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
+def time_left(step, end, ms_per_step, flow_warmup=0):
+    """The time left at the recent steps' pace: to the end of the run, or, during a flow warm-up,
+    to the end of the warm-up, whose steps (the flow network alone) are 3-4 times faster than the
+    joint steps after it, so that no single pace holds for both."""
+    if step < flow_warmup:
+        return f"warm-up ends in {format_eta(ms_per_step * (flow_warmup - step) / 1000)}"
+    return f"eta {format_eta(ms_per_step * (end - step) / 1000)}"
+
+
 def main(argv=None):
     cfg, model_cfg, tiny = parse_args(argv)
     rank, world_size, device = setup_device(cfg)
@@ -1163,7 +1172,7 @@ def run(model, optimizer, stream, lpips, cfgs, step, history, device, rank, log)
             history.append({"step": step, "skipped_step": True})
         window.append((stats, time.time() - t0))
         if step % cfg.log_every == 0 or step == end:
-            history.append(log_line(step, window, skipped, stream, t_start, first, end, cfg, log))
+            history.append(log_line(step, window, skipped, stream, end, cfg, log))
             window = []
         timed_out = cfg.max_minutes and time.time() - t_start > 60 * cfg.max_minutes
         validating = rank == 0 and cfg.val_every and step % cfg.val_every == 0
@@ -1184,13 +1193,11 @@ def run(model, optimizer, stream, lpips, cfgs, step, history, device, rank, log)
         log(f"done: {ckpt}, curves.png, strip.png, history.json in {out_dir}")
 
 
-def log_line(step, window, skipped, stream, t_start, first, end, cfg, log):
+def log_line(step, window, skipped, stream, end, cfg, log):
     """Print one fixed-format line and return its numbers for the history."""
     kept = [s for s, _ in window if not s["skipped"]] or [window[-1][0]]
     mean = lambda k: sum(s[k] for s in kept) / len(kept)  # noqa: E731
     ms = 1000 * sum(t for _, t in window) / len(window)
-    elapsed = time.time() - t_start
-    eta = elapsed / max(1, step - first) * (end - step)
     row = {"step": step, "lr": lr_at(step - 1, cfg), "loss": mean("loss"), "psnr": mean("psnr"),
            "grad_norm": mean("grad_norm"), "skipped": skipped, "ms": ms}
     flow = ""
@@ -1198,9 +1205,10 @@ def log_line(step, window, skipped, stream, t_start, first, end, cfg, log):
         if key in kept[0]:
             row[key] = mean(key)
             flow += f"{name} {row[key]:.5f} | "
+    left = time_left(step, end, ms, cfg.flow_warmup)
     log(f"step {step:6d}/{end} | lr {row['lr']:.2e} | loss {row['loss']:.5f} | "
         f"psnr {row['psnr']:5.2f} | {flow}gnorm {row['grad_norm']:6.3f} | skipped {skipped} "
-        f"(scenes {stream.n_skipped}) | {ms:5.0f} ms/step | eta {format_eta(eta)}")
+        f"(scenes {stream.n_skipped}) | {ms:5.0f} ms/step | {left}")
     return row
 
 

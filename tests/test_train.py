@@ -242,6 +242,16 @@ def test_schedule_warms_up_then_decays_to_the_floor():
     assert mid == pytest.approx(1e-4 * (0.01 + 0.99 * 0.5))
 
 
+def test_time_left_counts_the_warm_up_apart_from_the_joint_steps():
+    """A run of 9,000 steps at 400 ms per step, 5,000 of them a flow warm-up: at step 1,000 the
+    log says when the warm-up ends (4,000 steps: 26 min 40 s), not a time to the end at the
+    warm-up's pace; after it, the time to the end at the pace of the steps then."""
+    assert train.time_left(1000, 9000, 400.0, flow_warmup=5000) == "warm-up ends in 26m40s"
+    assert train.time_left(6000, 9000, 1500.0, flow_warmup=5000) == "eta 1h15m"
+    assert train.time_left(6000, 9000, 1500.0) == "eta 1h15m"
+    assert train.time_left(9000, 9000, 1500.0) == "eta 0m00s"
+
+
 def test_no_curriculum_uses_the_final_gaps_from_the_start():
     cfg = train.TrainConfig(curriculum="none")
     sampler, base = train.make_sampler(cfg), data.CURRICULA["procedural"]
