@@ -789,13 +789,17 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
         group["lr"] = lr_at(step, cfg) * group.get("lr_scale", 1.0)
     flow_net = getattr(unwrap(model), "flow", None)
     loss, stats = 0.0, {"psnr": float("nan")}
+    if flow_net is not None:  # beyond the paper: the flow network behind the cameras
+        loss, flows = beyond_paper.flow_loss(flow_net, batch.images)
+        stats["flow_loss"] = loss.item()
     if flow_net is None or step >= cfg.flow_warmup:
         out = predict(model, batch.images, batch.n_context, batch.K)
         if cfg.oracle:  # a diagnostic: one half from the ground truth
             out = beyond_paper.with_truth(out, batch, cfg.oracle)
         rendered = render_targets(out, batch.n_context, tuple(batch.images.shape[-2:]))
-        loss, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:], lpips,
-                                     cfg)
+        photometric, mse = photometric_loss(rendered.color, batch.images[:, batch.n_context:],
+                                            lpips, cfg)
+        loss = loss + photometric
         if cfg.supervised:  # fine-tuning: the ground truth's terms beside the photometric loss
             terms = supervised_loss(out, batch)
             loss = loss + sum(w * term for w, term in zip(SUPERVISED_WEIGHTS, terms))
@@ -804,12 +808,8 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
             net = unwrap(model)
             middle = ((net.config.near + net.config.far) / 2 if net.tiny.flow_scale_from_depth
                       else None)  # the depth's sigmoid is steepest there
-            term = beyond_paper.flow_depth_loss(flow_net, batch.images, out.depth, out.K, out.c2w,
-                                                middle)
+            term = beyond_paper.flow_depth_loss(flows, out.depth, out.K, out.c2w, middle)
             loss, stats["flow_depth_loss"] = loss + cfg.flow_depth * term, term.item()
-    if flow_net is not None:  # beyond the paper: the flow network behind the cameras
-        flow_term = beyond_paper.flow_loss(flow_net, batch.images)
-        loss, stats["flow_loss"] = loss + flow_term, flow_term.item()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     flow_params = list(flow_net.parameters()) if flow_net is not None else []

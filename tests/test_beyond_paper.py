@@ -354,6 +354,25 @@ def synthetic_matches(n=300, seed=0, noise=0.0, outliers=0.0):
     return x0[None], x1[None], R[None], t[None]
 
 
+def test_sampson_is_the_constraint_over_its_gradient_in_the_four_coordinates():
+    """Sampson's distance, from its definition: the epipolar constraint f = x1^T E x0 over the
+    norm of f's gradient in the matches' four image coordinates (u0, v0, u1, v1), the gradient
+    taken by autograd; zero for exact matches."""
+    x0, x1, R, t = synthetic_matches(n=50, noise=0.01)
+    uv = torch.cat([x0[0, :, :2], x1[0, :, :2]], -1).requires_grad_(True)  # (M, 4)
+    ones = torch.ones(len(uv), 1, dtype=uv.dtype)
+    E = bp.skew(t[0]) @ R[0]
+    f = (torch.cat([uv[:, 2:], ones], -1) @ E * torch.cat([uv[:, :2], ones], -1)).sum(-1)
+    grad, = torch.autograd.grad(f.sum(), uv)  # row m: f_m's gradient (each f_m reads row m)
+    expected = f.detach() / grad.norm(dim=-1)
+    got = bp.sampson(R, t, x0.transpose(1, 2), x1.transpose(1, 2))[0]  # rays as columns
+    assert torch.allclose(got, expected, rtol=1e-9, atol=1e-12)
+    assert expected.abs().max() > 1e-3  # the noise puts the matches off their epipolar lines
+    exact = synthetic_matches(n=50)
+    assert bp.sampson(exact[2], exact[3], *(x.transpose(1, 2) for x in exact[:2])).abs().max() \
+        < 1e-12
+
+
 def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
     """Exact matches: the 8-point algorithm gives the true pose (the decomposition with the
     points in front). 10 % outliers: it is tens of degrees off, and the Cauchy-weighted
@@ -368,7 +387,8 @@ def test_eight_point_solves_exact_matches_and_the_refinement_resists_outliers():
     err = lambda Ra, ta: (angle_deg(ta, t).item(), torch.linalg.matrix_norm(Ra - R).item())
     assert err(R8, t8)[0] > 10 and err(Rr, tr)[0] < 1.0  # degrees of the direction
     assert err(Rr, tr)[1] < 0.1 * err(R8, t8)[1]
-    cauchy = lambda Ra, ta: torch.log1p((bp.sampson(Ra, ta, x0, x1) / 0.005) ** 2).sum()
+    columns = x0.transpose(1, 2), x1.transpose(1, 2)  # (N, 3, M): sampson's layout
+    cauchy = lambda Ra, ta: torch.log1p((bp.sampson(Ra, ta, *columns) / 0.005) ** 2).sum()
     assert cauchy(Rr, tr) <= cauchy(R8, t8)
 
 
@@ -470,7 +490,7 @@ def test_flow_loss_prefers_the_true_shift_and_teaches_the_flow_network():
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     losses = []
     for step in range(15):
-        loss = bp.flow_loss(net, pair)
+        loss, _ = bp.flow_loss(net, pair)
         opt.zero_grad()
         loss.backward()
         if step == 0:
@@ -492,28 +512,33 @@ def test_induced_flow_of_a_sideways_step_is_focal_times_step_over_depth():
     assert torch.allclose(z, torch.tensor(4.0))
 
 
-def true_flow_net(batch):
-    """A stand-in for FlowNet: the true flows (true_flow) between the views of batch's one scene
-    that it is given, as the last of a one-level list."""
-    def view(image):
-        return next(v for v in range(batch.images.shape[1])
-                    if torch.equal(batch.images[0, v], image))
-    return lambda a, b: [torch.cat([true_flow(batch, view(x), view(y)) for x, y in zip(a, b)])]
+def true_view0_flows(batch):
+    """flow_loss's flows as the true depth and cameras imply them (true_flow): forward from view 0
+    to every view v >= 1 and backward, each (B, V - 1, 2, H, W)."""
+    V = batch.images.shape[1]
+    return (torch.stack([true_flow(batch, 0, v) for v in range(1, V)], 1),
+            torch.stack([true_flow(batch, v, 0) for v in range(1, V)], 1))
 
 
-def test_flow_depth_loss_vanishes_at_the_true_depth_and_pulls_a_wrong_one_back():
+@pytest.mark.parametrize("n_context", [2, 3])
+def test_flow_depth_loss_vanishes_at_the_true_depth_and_pulls_a_wrong_one_back(n_context):
     """With the true flows and cameras the induced-flow term is about 0 at the true depth; at the
     depth 1.5 times too far it is over a pixel, and at a depth halfway to a constant its gradient
     points back to the truth; it never pulls on the depth's scale as a whole, unless given a
-    middle, towards which it then pulls the scale with (log ratio)^2."""
+    middle, towards which it then pulls the scale with (log ratio)^2. With 3 context views the
+    third is paired with view 0, through flow_loss's backward flow."""
     ds = data.ProceduralDataset("val", kind="room", n_scenes=1)
     name, entry = next(iter(data.make_eval_index(ds, (10,), 1).items()))
-    batch = data.make_batch([ds.scene(ds.find(name), entry["context"] + entry["target"])], 2)
-    loss = lambda d, middle=None: bp.flow_depth_loss(true_flow_net(batch),  # noqa: E731
-                                                     batch.images, d, batch.K, batch.c2w, middle)
-    truth = batch.depth[:, :2]  # (1, 2, H, W)
+    batch = data.make_batch([ds.scene(ds.find(name), entry["context"] + entry["target"])],
+                            n_context)
+    flows = true_view0_flows(batch)
+    loss = lambda d, middle=None: bp.flow_depth_loss(flows, d, batch.K, batch.c2w,  # noqa: E731
+                                                     middle)
+    truth = batch.depth[:, :n_context]  # (1, Vc, H, W)
     assert loss(truth) < 0.005
     assert loss(1.5 * truth) > 1.0
+    last_wrong = torch.cat([truth[:, :-1], 1.5 * truth[:, -1:]], 1)  # only the last view's
+    assert loss(last_wrong) > 0.3  # its pixels are a third or a half of those the term holds
     cosine = lambda a, b: (a * b).sum() / (a.norm() * b.norm())  # noqa: E731
     for wrong in (1.5 * truth, (truth + truth.mean()) / 2):  # too far; halfway to a constant
         wrong.requires_grad_()
