@@ -170,7 +170,7 @@ TINY_MEASURES = beyond_paper.TinyScaleConfig(correlation_radius=8, correlation_s
 FLOW_MEASURES = dataclasses.replace(TINY_MEASURES, flow_cameras=True, flow_scale_from_depth=True)
 KNOWN_K = {"known_intrinsics": True}  # NAS3R-I; the flow cameras are solved with these too
 PRESETS = {
-    "tiny": (tiny_run(flow_warmup=1200, max_steps=1500, min_lr_ratio=0.3, val_every=300), KNOWN_K,
+    "tiny": (tiny_run(flow_warmup=1200, max_steps=1450, min_lr_ratio=0.3, val_every=290), KNOWN_K,
              FLOW_MEASURES),  # the demo, at most 15 minutes
     "tiny_long": (tiny_run(flow_warmup=5000, max_steps=9000, max_minutes=0.0, ckpt_every=250,
                            out_dir="runs/tiny_long"), KNOWN_K, FLOW_MEASURES),  # assets/tiny.pt
@@ -1089,8 +1089,9 @@ def format_eta(seconds):
 def time_left(step, end, ms_per_step, flow_warmup=0):
     """The time left at the recent steps' pace: to the end of the run, or, during a flow warm-up,
     to the end of the warm-up, whose steps (the flow network alone) are 3-4 times faster than the
-    joint steps after it, so that no single pace holds for both."""
-    if step < flow_warmup:
+    joint steps after it, so that no single pace holds for both (at the warm-up's last step the
+    joint steps' pace is not known yet: the time left to the warm-up's end is 0)."""
+    if step <= flow_warmup:
         return f"warm-up ends in {format_eta(ms_per_step * (flow_warmup - step) / 1000)}"
     return f"eta {format_eta(ms_per_step * (end - step) / 1000)}"
 

@@ -247,6 +247,7 @@ def test_time_left_counts_the_warm_up_apart_from_the_joint_steps():
     log says when the warm-up ends (4,000 steps: 26 min 40 s), not a time to the end at the
     warm-up's pace; after it, the time to the end at the pace of the steps then."""
     assert train.time_left(1000, 9000, 400.0, flow_warmup=5000) == "warm-up ends in 26m40s"
+    assert train.time_left(5000, 9000, 400.0, flow_warmup=5000) == "warm-up ends in 0m00s"
     assert train.time_left(6000, 9000, 1500.0, flow_warmup=5000) == "eta 1h15m"
     assert train.time_left(6000, 9000, 1500.0) == "eta 1h15m"
     assert train.time_left(9000, 9000, 1500.0) == "eta 0m00s"
