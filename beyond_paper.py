@@ -455,7 +455,7 @@ def sampson(R, t, x0, x1):
     """Sampson's first-order distance of each match to the epipolar constraint of E = [t]_x R,
     in the rays' (normalised) units. The rays come as columns, x0, x1 (N, 3, M): the solvers'
     inner loop runs here, and with the 3 as rows its products and sums run over contiguous
-    memory, 4-6 times faster on a CPU than over (N, M, 3). -> (N, M)."""
+    memory, about 4-5 times faster on a CPU than over (N, M, 3). -> (N, M)."""
     E = skew(t) @ R  # (N, 3, 3)
     Ex0, Etx1 = E @ x0, E.transpose(1, 2) @ x1  # (N, 3, M) each
     den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
