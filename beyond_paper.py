@@ -615,7 +615,19 @@ def induced_flow(points, K, c2w):
     return torch.stack([uv[..., 0] - u, uv[..., 1] - v], 1), z
 
 
-def flow_depth_loss(flows, depth, K, c2w, middle=None):
+def flow_per_log_depth(depth, K, c2w, partner, flow):
+    """How far each pixel's induced flow (induced_flow) moves when its depth grows by 1 %, per
+    unit of log depth, at least 0.5 px: the flow's sensitivity to the depth, large for near
+    points and wide baselines, small for far ones. depth (B, Vc, H, W); K, c2w (B, V, ...);
+    flow (B Vc, 2, H, W) the induced flow at depth -> (B Vc, H, W) pixels. No gradient."""
+    with torch.no_grad():
+        points = nas3r.lift_depth(1.01 * depth, K[:, :depth.shape[1]], c2w[:, :depth.shape[1]])
+        moved, _ = induced_flow(points.flatten(0, 1), K[:, partner].flatten(0, 1),
+                                c2w[:, partner].flatten(0, 1))  # (B Vc, 2, H, W)
+        return ((moved - flow).norm(dim=1) / math.log(1.01)).clamp_min(0.5)
+
+
+def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
     """The depth's induced-flow term (train.py --flow-depth W, FlowMap's loss, Smith et al. 2024):
     each context view's depth, lifted with the flow cameras, must move its pixels where the flow
     network moves them in its partner context view (view 1 for view 0, view 0 for the others),
@@ -624,6 +636,10 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None):
     that would scale each scene's depth as a whole is taken out (the scale is the cameras').
     With middle, where the cameras' scale is the depth's (flow_scale_from_depth), that free scale
     is held there instead: + (log of each scene's geometric-mean depth / middle)^2.
+    With log_depth (train.py --flow-depth-log true), each pixel's distance is divided by its
+    flow's sensitivity to the depth (flow_per_log_depth), an error in units of log depth, as the
+    abs-rel counts it, so that far points, whose flow barely moves, weigh as much as near ones;
+    times the mean sensitivity over the pixels held, so that the term keeps its pixels' scale.
     flows: flow_loss's (forward view 0 -> v, backward v -> 0), each (B, V - 1, 2, H, W);
     depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) the prediction's -> 0-dim."""
     B, Vc, H, W = depth.shape
@@ -639,7 +655,11 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None):
     flow, z = induced_flow(points, K[:, partner].flatten(0, 1), c2w[:, partner].flatten(0, 1)
                            .detach())  # (B Vc, 2, H, W), (B Vc, H, W)
     keep = (keep & (z.detach() > 0)).to(depth.dtype)
-    error = ((flow - to_partner).square().sum(1) + 1e-6).sqrt()
+    error = ((flow - to_partner).square().sum(1) + 1e-6).sqrt()  # (B Vc, H, W) pixels
+    if log_depth:
+        sensitivity = flow_per_log_depth(depth.detach(), K, c2w.detach(), partner, flow.detach())
+        mean = (sensitivity * keep).sum() / keep.sum().clamp_min(1)
+        error = error / sensitivity * mean
     return (error * keep).sum() / keep.sum().clamp_min(1) + gauge
 
 

@@ -106,6 +106,8 @@ class TrainConfig:
     #                                  network alone (its cameras are noise until it has learnt)
     flow_depth: float = 0.0          # --flow-cameras: weight of the depth's induced-flow term
     #                                  (beyond_paper.flow_depth_loss); 0: off, as in the paper
+    flow_depth_log: bool = False     # --flow-depth: the term's error in units of log depth, not
+    #                                  pixels (far points weigh as much as near ones)
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -289,6 +291,9 @@ def check_config(cfg, model_cfg, tiny):
     if cfg.flow_warmup and not tiny.flow_cameras:
         raise ValueError(f"--flow-warmup: trains the flow network of --flow-cameras true, which "
                          f"is off, got --flow-warmup {cfg.flow_warmup}")
+    if cfg.flow_depth_log and not cfg.flow_depth:
+        raise ValueError("--flow-depth-log: changes the units of the induced-flow term of "
+                         "--flow-depth W, which is 0 (off)")
     if cfg.flow_depth and not tiny.flow_cameras:
         raise ValueError(f"--flow-depth: compares the depth with the flow network of "
                          f"--flow-cameras true, which is off, got --flow-depth {cfg.flow_depth}")
@@ -808,7 +813,8 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
             net = unwrap(model)
             middle = ((net.config.near + net.config.far) / 2 if net.tiny.flow_scale_from_depth
                       else None)  # the depth's sigmoid is steepest there
-            term = beyond_paper.flow_depth_loss(flows, out.depth, out.K, out.c2w, middle)
+            term = beyond_paper.flow_depth_loss(flows, out.depth, out.K, out.c2w, middle,
+                                                cfg.flow_depth_log)
             loss, stats["flow_depth_loss"] = loss + cfg.flow_depth * term, term.item()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()

@@ -512,6 +512,49 @@ def test_induced_flow_of_a_sideways_step_is_focal_times_step_over_depth():
     assert torch.allclose(z, torch.tensor(4.0))
 
 
+def two_planes(wrong=None):
+    """A step of 0.5 sideways between two cameras (focal 10 px, 8 x 16 pixels) before two
+    fronto-parallel planes, the left half of the image 2 deep, the right half 8: the true flows
+    both ways (each pixel moves 10 x 0.5 / z px), and the context depth with one half 10 % too
+    far (wrong "near" or "far"). -> flows, depth (1, 2, 8, 16), K (1, 2, 3, 3), c2w (1, 2, 4, 4)."""
+    K = render.intrinsics(*torch.tensor([10.0, 10.0, 8.0, 4.0]).split(1))  # (1, 3, 3)
+    K = K[:, None].expand(1, 2, 3, 3)
+    c2w = torch.eye(4).repeat(1, 2, 1, 1)
+    c2w[0, 1, 0, 3] = 0.5
+    u = torch.arange(16.0) + 0.5
+    z0 = torch.where(u < 8, 2.0, 8.0).expand(8, 16)  # view 0's columns
+    z1 = torch.where(u + 2.5 < 8, 2.0, 8.0).expand(8, 16)  # the same planes seen from view 1
+    flow = lambda z, sign: torch.stack([sign * 5.0 / z, torch.zeros_like(z)])[None, None]  # noqa
+    flows = flow(z0, -1.0), flow(z1, 1.0)  # (1, 1, 2, 8, 16) each: 0 -> 1 and 1 -> 0
+    depth = torch.stack([z0, z1])[None]  # (1, 2, 8, 16)
+    if wrong:
+        half = (depth < 5) if wrong == "near" else (depth > 5)
+        depth = torch.where(half, 1.1 * depth, depth)
+    return flows, depth, K, c2w
+
+
+def test_the_log_depth_term_weighs_far_points_as_much_as_near_ones():
+    """flow_per_log_depth is the flow's change per unit of log depth: 10 x 0.5 / z px for the
+    sideways step (within the 1 % finite difference). A depth 10 % too far costs each pixel of the
+    near plane 4 times the pixels it costs one of the far plane (their flows differ 4 times),
+    and in units of log depth (--flow-depth-log true) the same: the ratio of the two halves'
+    costs in pixels is 4 times their ratio in log depth (the halves keep different numbers of
+    pixels, since the near one's flow takes more of them out of the image). The true depth costs
+    nothing."""
+    flows, depth, K, c2w = two_planes()
+    points = lift_depth(depth, K, c2w)  # (1, 2, 8, 16, 3)
+    induced, _ = bp.induced_flow(points.flatten(0, 1), K[:, [1, 0]].flatten(0, 1),
+                                 c2w[:, [1, 0]].flatten(0, 1))
+    per_log = bp.flow_per_log_depth(depth, K, c2w, [1, 0], induced)  # (2, 8, 16)
+    assert torch.allclose(per_log, 5.0 / depth[0], rtol=0.01)
+    loss = lambda wrong, log: bp.flow_depth_loss(flows, two_planes(wrong)[1], K, c2w,  # noqa
+                                                 log_depth=log).item()
+    in_pixels = loss("near", False) / loss("far", False)
+    in_log_depth = loss("near", True) / loss("far", True)
+    assert in_pixels / in_log_depth == pytest.approx(4.0, rel=0.05)
+    assert loss(None, True) < 0.01 < loss("far", True)
+
+
 def true_view0_flows(batch):
     """flow_loss's flows as the true depth and cameras imply them (true_flow): forward from view 0
     to every view v >= 1 and backward, each (B, V - 1, 2, H, W)."""

@@ -179,6 +179,7 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--preset", "tiny_camera_head", "--flow-warmup", "100"], "--flow-warmup"),
     (["--flow-cameras", "false"], "flow_scale_from_depth: needs flow_cameras"),
     (["--preset", "tiny_camera_head", "--flow-depth", "0.1"], "--flow-depth"),
+    (["--flow-depth", "0", "--flow-depth-log", "true"], "--flow-depth-log"),
     (["--flow-depth=-1"], "--flow-depth: expected >= 0"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
 ])
@@ -463,16 +464,38 @@ def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path
     assert [h["val"]["auc@20"] is not None for h in history if "val" in h] == [True]
 
 
+@pytest.mark.parametrize("log_depth", [False, True])
+def test_flow_depth_log_reaches_the_induced_flow_term(tmp_path, monkeypatch, log_depth):
+    """--flow-depth-log true hands log_depth=True to beyond_paper.flow_depth_loss, whose value is
+    then the step's flow_depth_loss; without it, False."""
+    seen = []
+    term = beyond_paper.flow_depth_loss
+    monkeypatch.setattr(beyond_paper, "flow_depth_loss",
+                        lambda *a: seen.append(a[-1]) or term(*a))
+    argv = MICRO + FLOW + ["--out_dir", str(tmp_path), "--flow_depth_log", str(log_depth).lower()]
+    cfg, model_cfg, tiny = train.parse_args(argv)
+    torch.manual_seed(0)
+    model = beyond_paper.build_model(model_cfg, tiny)
+    optimizer = torch.optim.AdamW(train.optimizer_groups(model, cfg), lr=cfg.lr)
+    stream = data.TrainStream(train.make_datasets(cfg, model_cfg.image_size),
+                              train.make_sampler(cfg), cfg.batch_size, 0)
+    stats = train.train_step(model, optimizer, stream.next(1), None, cfg, 1)  # after the warm-up
+    assert seen == [log_depth] and math.isfinite(stats["flow_depth_loss"])
+
+
 def test_the_shipped_checkpoint_is_the_long_preset():
     """assets/tiny.pt is `python train.py --preset tiny_long` to its end: its recorded model,
     measures and training fields are the preset's, apart from bookkeeping (where it wrote, how
     often it reported, its threads) and the LPIPS weight, which a machine without the LPIPS
-    files records as 0 (train.py says so at start)."""
+    files records as 0 (train.py says so at start). A field added to TrainConfig after it was
+    written is taken at its default, which is what the code that wrote it did."""
     ckpt = torch.load(ROOT / "assets" / "tiny.pt", weights_only=True)
     cfg, model_cfg, tiny = train.parse_args(["--preset", "tiny_long"])
     skip = {"out_dir", "resume", "threads", "log_every", "val_every", "ckpt_every", "device",
             "lpips_weight"}
     fields_of = lambda config: {k: v for k, v in config.items() if k not in skip}  # noqa: E731
-    assert fields_of(ckpt["train_config"]) == fields_of(dataclasses.asdict(cfg))
+    recorded = {**dataclasses.asdict(train.TrainConfig()), **ckpt["train_config"]}
+    assert set(recorded) - set(ckpt["train_config"]) == {"flow_depth_log"}  # the later ones
+    assert fields_of(recorded) == fields_of(dataclasses.asdict(cfg))
     assert ckpt["model_config"] == dataclasses.asdict(model_cfg)
     assert ckpt["tiny_scale_config"] == dataclasses.asdict(tiny) and ckpt["step"] == cfg.max_steps
