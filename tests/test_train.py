@@ -433,6 +433,17 @@ def test_oracle_runs_say_so_and_record_it(tmp_path, capsys):
         "cameras"
 
 
+def model_and_stream(argv):
+    """(TrainConfig, a fresh model (seed 0), its AdamW, the training stream) of a command line."""
+    cfg, model_cfg, tiny = train.parse_args(argv)
+    torch.manual_seed(0)
+    model = beyond_paper.build_model(model_cfg, tiny)
+    optimizer = torch.optim.AdamW(train.optimizer_groups(model, cfg), lr=cfg.lr)
+    stream = data.TrainStream(train.make_datasets(cfg, model_cfg.image_size),
+                              train.make_sampler(cfg), cfg.batch_size, 0)
+    return cfg, model, optimizer, stream
+
+
 def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path):
     """--flow-cameras true --flow-warmup 1: the first step moves the flow network's weights and
     nothing else, the second the depth and Gaussian heads too; the camera head, whose cameras
@@ -440,12 +451,7 @@ def test_flow_cameras_train_the_flow_network_alone_then_beside_the_rest(tmp_path
     term (--flow-depth, its scale held with --flow-scale-from-depth) are logged, and validation
     runs on the checkpoint."""
     argv = MICRO + FLOW + ["--out_dir", str(tmp_path), "--warmup_steps", "0"]
-    cfg, model_cfg, tiny = train.parse_args(argv)
-    torch.manual_seed(0)
-    model = beyond_paper.build_model(model_cfg, tiny)
-    optimizer = torch.optim.AdamW(train.optimizer_groups(model, cfg), lr=cfg.lr)
-    stream = data.TrainStream(train.make_datasets(cfg, model_cfg.image_size),
-                              train.make_sampler(cfg), cfg.batch_size, 0)
+    cfg, model, optimizer, stream = model_and_stream(argv)
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
     moved = lambda prefix: any(not torch.equal(before[n], p) for n, p in  # noqa: E731
                                model.named_parameters() if n.startswith(prefix))
@@ -473,12 +479,7 @@ def test_flow_depth_log_reaches_the_induced_flow_term(tmp_path, monkeypatch, log
     monkeypatch.setattr(beyond_paper, "flow_depth_loss",
                         lambda *a: seen.append(a[-1]) or term(*a))
     argv = MICRO + FLOW + ["--out_dir", str(tmp_path), "--flow_depth_log", str(log_depth).lower()]
-    cfg, model_cfg, tiny = train.parse_args(argv)
-    torch.manual_seed(0)
-    model = beyond_paper.build_model(model_cfg, tiny)
-    optimizer = torch.optim.AdamW(train.optimizer_groups(model, cfg), lr=cfg.lr)
-    stream = data.TrainStream(train.make_datasets(cfg, model_cfg.image_size),
-                              train.make_sampler(cfg), cfg.batch_size, 0)
+    cfg, model, optimizer, stream = model_and_stream(argv)
     stats = train.train_step(model, optimizer, stream.next(1), None, cfg, 1)  # after the warm-up
     assert seen == [log_depth] and math.isfinite(stats["flow_depth_loss"])
 
