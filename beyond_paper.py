@@ -648,6 +648,7 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
     depth = depth * (log_scale.detach() - log_scale).exp()  # the same values
     partner = [1] + [0] * (Vc - 1)
     forward, backward = flows  # view 0 -> 1 is view 0's to its partner, v -> 0 view v's
+    # (B Vc, 2, H, W) each: every context view's flow to its partner, and back
     to_partner = torch.cat([forward[:, :1], backward[:, :Vc - 1]], 1).flatten(0, 1)
     from_partner = torch.cat([backward[:, :1], forward[:, :Vc - 1]], 1).flatten(0, 1)
     keep = consistent(to_partner, from_partner)  # (B Vc, H, W)
