@@ -33,6 +33,8 @@ unless asked for, and every number it changes is reported beside the network's o
      the context views' depth, with the flow cameras, must move each pixel to where the flow
      network matches it. The term teaches the depth's shape only; with the scale from the depth
      it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
+     With --flow-depth-log true its distance counts in log depth instead of pixels
+     (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23).
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -620,8 +622,9 @@ def flow_per_log_depth(depth, K, c2w, partner, flow):
     unit of log depth, at least 0.5 px: the flow's sensitivity to the depth, large for near
     points and wide baselines, small for far ones. depth (B, Vc, H, W); K, c2w (B, V, ...);
     flow (B Vc, 2, H, W) the induced flow at depth -> (B Vc, H, W) pixels. No gradient."""
+    Vc = depth.shape[1]
     with torch.no_grad():
-        points = nas3r.lift_depth(1.01 * depth, K[:, :depth.shape[1]], c2w[:, :depth.shape[1]])
+        points = nas3r.lift_depth(1.01 * depth, K[:, :Vc], c2w[:, :Vc])  # (B, Vc, H, W, 3)
         moved, _ = induced_flow(points.flatten(0, 1), K[:, partner].flatten(0, 1),
                                 c2w[:, partner].flatten(0, 1))  # (B Vc, 2, H, W)
         return ((moved - flow).norm(dim=1) / math.log(1.01)).clamp_min(0.5)
