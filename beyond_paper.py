@@ -34,7 +34,7 @@ unless asked for, and every number it changes is reported beside the network's o
      network matches it. The term teaches the depth's shape only; with the scale from the depth
      it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
      With --flow-depth-log true its distance counts in log depth instead of pixels
-     (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23).
+     (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23-7.24).
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment

@@ -1,7 +1,7 @@
 """train.py: NAS3R's self-supervised training, from a CPU demo to the paper's full scale.
 
     python train.py                                  # tiny demo: procedural rooms, 64^2, CPU
-    python train.py --preset tiny_long               # assets/tiny.pt: about 3 h on 2 cores
+    python train.py --preset tiny_long               # assets/tiny.pt: about 2 h on one thread
     python train.py --max-steps 2000 --lr 3e-4       # any field below is a flag
     torchrun --nproc_per_node 8 train.py --preset re10k --data data/re10k
 
@@ -148,13 +148,15 @@ class TrainConfig:
 
 # The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
 # a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
-# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.22), and
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.24), and
 # "tiny_camera_head" the paper's camera head with the cost volume (--correlation-radius 0
 # --context-baseline 0 is then the paper's model).
 def tiny_run(**changes):
     """A tiny run with flow cameras: the flow network alone for flow_warmup steps, then all of
-    it with the induced-flow term; no curriculum (the flow learns from every gap), lr 1e-3."""
-    return TrainConfig(**{**dict(curriculum="none", lr=1e-3, flow_depth=0.1), **changes})
+    it with the induced-flow term in log depth; no curriculum (the flow learns from every gap),
+    lr 1e-3."""
+    return TrainConfig(**{**dict(curriculum="none", lr=1e-3, flow_depth=0.1, flow_depth_log=True),
+                          **changes})
 
 
 def paper_run(name, **changes):

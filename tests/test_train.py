@@ -496,7 +496,7 @@ def test_the_shipped_checkpoint_is_the_long_preset():
             "lpips_weight"}
     fields_of = lambda config: {k: v for k, v in config.items() if k not in skip}  # noqa: E731
     recorded = {**dataclasses.asdict(train.TrainConfig()), **ckpt["train_config"]}
-    assert set(recorded) - set(ckpt["train_config"]) == {"flow_depth_log"}  # the later ones
+    assert set(recorded) - set(ckpt["train_config"]) == set()  # none added after it, so far
     assert fields_of(recorded) == fields_of(dataclasses.asdict(cfg))
     assert ckpt["model_config"] == dataclasses.asdict(model_cfg)
     assert ckpt["tiny_scale_config"] == dataclasses.asdict(tiny) and ckpt["step"] == cfg.max_steps
