@@ -488,15 +488,13 @@ def test_the_shipped_checkpoint_is_the_long_preset():
     """assets/tiny.pt is `python train.py --preset tiny_long` to its end: its recorded model,
     measures and training fields are the preset's, apart from bookkeeping (where it wrote, how
     often it reported, its threads) and the LPIPS weight, which a machine without the LPIPS
-    files records as 0 (train.py says so at start). A field added to TrainConfig after it was
-    written is taken at its default, which is what the code that wrote it did."""
+    files records as 0 (train.py says so at start). It records every field TrainConfig has."""
     ckpt = torch.load(ROOT / "assets" / "tiny.pt", weights_only=True)
     cfg, model_cfg, tiny = train.parse_args(["--preset", "tiny_long"])
     skip = {"out_dir", "resume", "threads", "log_every", "val_every", "ckpt_every", "device",
             "lpips_weight"}
     fields_of = lambda config: {k: v for k, v in config.items() if k not in skip}  # noqa: E731
-    recorded = {**dataclasses.asdict(train.TrainConfig()), **ckpt["train_config"]}
-    assert set(recorded) - set(ckpt["train_config"]) == set()  # none added after it, so far
-    assert fields_of(recorded) == fields_of(dataclasses.asdict(cfg))
+    assert set(ckpt["train_config"]) == set(dataclasses.asdict(cfg))
+    assert fields_of(ckpt["train_config"]) == fields_of(dataclasses.asdict(cfg))
     assert ckpt["model_config"] == dataclasses.asdict(model_cfg)
     assert ckpt["tiny_scale_config"] == dataclasses.asdict(tiny) and ckpt["step"] == cfg.max_steps
