@@ -1,7 +1,7 @@
 """train.py: NAS3R's self-supervised training, from a CPU demo to the paper's full scale.
 
     python train.py                                  # tiny demo: procedural rooms, 64^2, CPU
-    python train.py --preset tiny_long               # assets/tiny.pt: about 2 h on one thread
+    python train.py --preset tiny_long               # assets/tiny.pt: 1 h 45 min on 2 cores
     python train.py --max-steps 2000 --lr 3e-4       # any field below is a flag
     torchrun --nproc_per_node 8 train.py --preset re10k --data data/re10k
 
