@@ -643,6 +643,8 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
     flow's sensitivity to the depth (flow_per_log_depth), an error in units of log depth, as the
     abs-rel counts it, so that far points, whose flow barely moves, weigh as much as near ones;
     times the mean sensitivity over the pixels held, so that the term keeps its pixels' scale.
+    (The price: a far pixel's flow noise becomes a large error in log depth, and the term then
+    scores a range drawn in better than the true depth; EXPERIMENTS.md 7.25.)
     flows: flow_loss's (forward view 0 -> v, backward v -> 0), each (B, V - 1, 2, H, W);
     depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) the prediction's -> 0-dim."""
     B, Vc, H, W = depth.shape

@@ -148,7 +148,7 @@ class TrainConfig:
 
 # The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
 # a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
-# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.24), and
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.25), and
 # "tiny_camera_head" the paper's camera head with the cost volume (--correlation-radius 0
 # --context-baseline 0 is then the paper's model).
 def tiny_run(**changes):
