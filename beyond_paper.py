@@ -35,9 +35,6 @@ unless asked for, and every number it changes is reported beside the network's o
      it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
      With --flow-depth-log true its distance counts in log depth instead of pixels
      (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23-7.24).
-   Beside the network, one training measure: --weight-average D keeps an exponential moving
-   average of all weights (update_average, decay D per step; Polyak and Juditsky 1992), which
-   validation, eval.py and --init read instead of the last step's weights.
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -675,22 +672,6 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
 # ----------------------------------------------------------------------------- a diagnostic
 
 ORACLE_PARTS = ("cameras", "depth")
-
-
-@torch.no_grad()
-def update_average(average, model, decay):
-    """One step of the exponential moving average of a model's weights (train.py
-    --weight-average): average <- decay * average + (1 - decay) * weights, for every floating
-    point entry of model.state_dict(); integer buffers are copied. average: a dict of tensors,
-    filled with a copy of the weights when empty. Returns it."""
-    for name, value in model.state_dict().items():
-        if name not in average:
-            average[name] = value.detach().clone()
-        elif value.is_floating_point():
-            average[name].lerp_(value, 1 - decay)
-        else:
-            average[name].copy_(value)
-    return average
 
 
 def with_truth(out, batch, part):

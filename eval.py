@@ -944,7 +944,7 @@ def load_checkpoint(path, device):
         raise ValueError(f"--ckpt {path}: written by another version of train.py ({err})") from None
     model = beyond_paper.build_model(config, tiny)
     try:
-        model.load_state_dict(train.trained_weights(ckpt))
+        model.load_state_dict(ckpt["model"])
     except RuntimeError as err:
         raise ValueError(f"--ckpt {path}: its weights do not fit its configuration "
                          f"({str(err).splitlines()[0][:160]})") from None

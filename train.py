@@ -33,7 +33,6 @@ LPIPS (Zhang et al. 2018) lives here, since the loss needs it; eval.py imports i
 Shapes and camera conventions are those of render.py's docstring.
 """
 import argparse
-import copy
 import dataclasses
 import gc
 import importlib.util
@@ -109,9 +108,6 @@ class TrainConfig:
     #                                  (beyond_paper.flow_depth_loss); 0: off, as in the paper
     flow_depth_log: bool = False     # --flow-depth: the term's error in units of log depth, not
     #                                  pixels (far points weigh as much as near ones)
-    weight_average: float = 0.0      # beyond the paper: decay per step of a moving average of
-    #                                  the weights, which validation, eval.py and --init read
-    #                                  (beyond_paper.update_average); 0: off
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -134,7 +130,6 @@ class TrainConfig:
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
                    ("flip_prob", 0 <= self.flip_prob <= 1, "in [0, 1]"),
-                   ("weight_average", 0 <= self.weight_average < 1, "in [0, 1)"),
                    ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
                    ("warmup_start", 0 < self.warmup_start <= 1, "in (0, 1]"),
                    ("beta1", 0 <= self.beta1 < 1, "in [0, 1)"),
@@ -898,11 +893,10 @@ def make_datasets(cfg, image_size):
 
 # ----------------------------------------------------------------------------- checkpoints
 
-def save_checkpoint(path, model, optimizer, stream, step, history, cfgs, average=None):
+def save_checkpoint(path, model, optimizer, stream, step, history, cfgs):
     """Write atomically: a temporary file beside the target, then os.replace (a crash mid-write
     leaves the previous checkpoint intact). Loadable with torch.load(weights_only=True).
-    cfgs: (TrainConfig, NAS3RConfig, TinyScaleConfig), stored as dicts. average: the weights'
-    moving average (--weight-average), stored beside the weights, which resume needs."""
+    cfgs: (TrainConfig, NAS3RConfig, TinyScaleConfig), stored as dicts."""
     train_cfg, model_cfg, tiny = cfgs
     state = {"model": unwrap(model).state_dict(), "optimizer": optimizer.state_dict(),
              "step": step, "stream": stream.state_dict(), "history": history,
@@ -910,8 +904,6 @@ def save_checkpoint(path, model, optimizer, stream, step, history, cfgs, average
              "model_config": dataclasses.asdict(model_cfg),
              "tiny_scale_config": dataclasses.asdict(tiny),
              "rng": {"torch": torch.get_rng_state(), "python": list(random.getstate()[1])}}
-    if average:
-        state["average"] = average
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
@@ -935,12 +927,6 @@ def read_checkpoint(path, flag="--ckpt"):
     return state
 
 
-def trained_weights(state):
-    """What a run produced: its weights' moving average where it kept one (--weight-average),
-    else its last step's weights."""
-    return state.get("average") or state["model"]
-
-
 def saved_measures(state):
     """A checkpoint's tiny-scale measures, those added since it was written at their defaults."""
     return {**dataclasses.asdict(beyond_paper.TinyScaleConfig()),
@@ -948,7 +934,7 @@ def saved_measures(state):
 
 
 def load_checkpoint(path, model, optimizer, stream, cfgs):
-    """Restore a run in place; returns (step, history, the weights' moving average or {})."""
+    """Restore a run in place; returns (step, history)."""
     state = read_checkpoint(path, "--resume")
     _, model_cfg, tiny = cfgs
     if (state["model_config"] != dataclasses.asdict(model_cfg)
@@ -960,7 +946,7 @@ def load_checkpoint(path, model, optimizer, stream, cfgs):
     stream.load_state_dict(state["stream"])
     torch.set_rng_state(state["rng"]["torch"])
     random.setstate((3, tuple(state["rng"]["python"]), None))  # (version, Mersenne state, gauss)
-    return state["step"], state["history"], state.get("average", {})
+    return state["step"], state["history"]
 
 
 def init_weights(path, model, cfgs):
@@ -974,7 +960,7 @@ def init_weights(path, model, cfgs):
             or weighted(saved_measures(state)) != weighted(dataclasses.asdict(tiny))):
         raise ValueError(f"--init {path}: trained with another model configuration; pass the "
                          f"flags it was trained with")
-    model.load_state_dict(trained_weights(state))
+    model.load_state_dict(state["model"])
 
 
 def unwrap(model):
@@ -1132,15 +1118,15 @@ def main(argv=None):
                               cfg.batch_size, cfg.seed, rank, world_size, flip_prob=cfg.flip_prob)
     lpips, cfg = load_lpips(cfg, rank)
     lpips = lpips.to(device) if lpips is not None else None
-    step, history, average = 0, [], {}
+    step, history = 0, []
     if cfg.init:
         init_weights(cfg.init, model, (cfg, model_cfg, tiny))
         log(f"weights from {cfg.init}")
     if cfg.pretrained and not cfg.resume:  # a resumed run has them in its checkpoint
         load_pretrained(cfg.pretrained, model, log)
     if cfg.resume:
-        step, history, average = load_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream,
-                                                 (cfg, model_cfg, tiny))
+        step, history = load_checkpoint(out_dir / "ckpt.pt", model, optimizer, stream,
+                                        (cfg, model_cfg, tiny))
         log(f"resumed from {out_dir / 'ckpt.pt'} at step {step}")
     if world_size > 1:
         # vggt's unused point-map head (point_head) and a lone CroCo view leave weights unused
@@ -1158,8 +1144,7 @@ def main(argv=None):
         part = "cameras come" if cfg.oracle == "cameras" else "depth comes"
         log(f"DIAGNOSTIC: the {part} from the ground truth in training (--oracle "
             f"{cfg.oracle}); this is not self-supervised NAS3R")
-    run(model, optimizer, stream, lpips, (cfg, model_cfg, tiny), (step, history, average), device,
-        rank, log)
+    run(model, optimizer, stream, lpips, (cfg, model_cfg, tiny), step, history, device, rank, log)
     if world_size > 1:
         log(f"ranks in sync: {ranks_in_sync(model)}")
         # DDP's reducer holds the process group and sits in reference cycles: left to the
@@ -1179,23 +1164,18 @@ def ranks_in_sync(model):
     return bool(torch.equal(lo, hi))
 
 
-def run(model, optimizer, stream, lpips, cfgs, progress, device, rank, log):
-    """The training loop: steps, log lines, checkpoints, validation and pictures. progress:
-    (step, history, the weights' moving average: {} to start one, unused without it)."""
-    cfg, (step, history, average) = cfgs[0], progress
+def run(model, optimizer, stream, lpips, cfgs, step, history, device, rank, log):
+    """The training loop: steps, log lines, checkpoints, validation and pictures."""
+    cfg = cfgs[0]
     out_dir, ckpt = Path(cfg.out_dir), Path(cfg.out_dir) / "ckpt.pt"
     end = min(cfg.max_steps, cfg.stop_step) if cfg.stop_step else cfg.max_steps
     t_start, window, first = time.time(), [], step
     skipped = sum(1 for h in history if h.get("skipped_step"))
-    average = average if cfg.weight_average else None
-    save = lambda: save_checkpoint(ckpt, model, optimizer, stream, step, history, cfgs,  # noqa
-                                   average)
+    save = lambda: save_checkpoint(ckpt, model, optimizer, stream, step, history, cfgs)  # noqa
     while step < end:
         t0 = time.time()
         stats = train_step(model, optimizer, stream.next(step).to(device), lpips, cfg, step)
         step += 1
-        if average is not None:  # beyond the paper: the weights' moving average
-            beyond_paper.update_average(average, unwrap(model), cfg.weight_average)
         skipped += stats["skipped"]
         if stats["skipped"]:
             history.append({"step": step, "skipped_step": True})
@@ -1217,11 +1197,7 @@ def run(model, optimizer, stream, lpips, cfgs, progress, device, rank, log):
             break
     if rank == 0 and step > first:
         save_curves(history, out_dir / "curves.png")
-        shown = unwrap(model)
-        if average:  # the strip shows what validation and eval.py read
-            shown = copy.deepcopy(shown)
-            shown.load_state_dict(average)
-        save_strip(out_dir / "strip.png", shown, stream.next(end).to(device))
+        save_strip(out_dir / "strip.png", unwrap(model), stream.next(end).to(device))
         (out_dir / "history.json").write_text(json.dumps(history, indent=0))
         log(f"done: {ckpt}, curves.png, strip.png, history.json in {out_dir}")
 

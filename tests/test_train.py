@@ -96,12 +96,10 @@ FLOW = ["--flow_cameras", "true", "--context_baseline", "0.5", "--known_intrinsi
         "true"]  # beyond the paper: flow cameras, one step of the flow network alone
 
 
-@pytest.mark.parametrize("measures", [[], FLOW, FLOW + ["--weight_average", "0.5"]],
-                         ids=["camera head", "flow cameras", "weight average"])
+@pytest.mark.parametrize("measures", [[], FLOW], ids=["camera head", "flow cameras"])
 def test_resume_reproduces_the_uninterrupted_run(tmp_path, measures):
     """Stop at step 3 (checkpoint), resume to 6: the same losses as one run of 6 steps; with the
-    flow cameras too, whose two parameter groups are clipped in a fixed order, and with the
-    weights' moving average, which the checkpoint carries."""
+    flow cameras too, whose two parameter groups are clipped in a fixed order."""
     common = MICRO + measures + ["--max_steps", "6", "--log_every", "1", "--ckpt_every", "100",
                                  "--warmup_steps", "2"]
     train.main(common + ["--out_dir", str(tmp_path / "a")])
@@ -112,8 +110,6 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path, measures):
     assert len(losses_of(a["history"])) == 6
     assert losses_of(a["history"]) == losses_of(b["history"])  # exact, not approximate
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
-    assert a.keys() == b.keys() and ("average" in a) == ("--weight_average" in measures)
-    assert all(torch.equal(a["average"][k], b["average"][k]) for k in a.get("average", {}))
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
@@ -186,7 +182,6 @@ def test_ddp_two_processes_end_in_sync(tmp_path):
     (["--flow-depth", "0", "--flow-depth-log", "true"], "--flow-depth-log"),
     (["--flow-depth=-1"], "--flow-depth: expected >= 0"),
     (["--init", "a.pt", "--resume", "true"], "--init"),
-    (["--weight-average", "1"], "--weight-average: expected in [0, 1)"),
 ])
 def test_bad_flags_are_refused_in_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_:
@@ -407,41 +402,6 @@ def test_init_starts_from_a_checkpoint_of_the_same_model(tmp_path):
     with pytest.raises(ValueError, match="another model configuration"):
         train.main(MICRO + ["--out_dir", str(tmp_path / "c"), "--max_steps", "1",
                             "--init", str(tmp_path / "a" / "ckpt.pt"), "--dec_depth", "3"])
-
-
-def test_update_average_weighs_each_step_geometrically():
-    """Three weights through update_average at decay 0.5: the first fills the average, then
-    a <- 0.5 a + 0.5 w, so a = w1 / 4 + w2 / 4 + w3 / 2; an integer buffer is copied."""
-    model = torch.nn.Linear(3, 2)
-    model.register_buffer("count", torch.tensor(0))
-    torch.manual_seed(0)
-    values, average = [torch.randn(2, 3) for _ in range(3)], {}
-    for i, w in enumerate(values):
-        with torch.no_grad():
-            model.weight.copy_(w)
-            model.count.fill_(i + 1)
-        beyond_paper.update_average(average, model, 0.5)
-    expected = values[0] / 4 + values[1] / 4 + values[2] / 2
-    assert torch.allclose(average["weight"], expected, atol=1e-6)
-    assert average["count"].item() == 3 and not torch.equal(average["weight"], model.weight)
-
-
-def test_weight_average_is_what_eval_and_init_read(tmp_path):
-    """With --weight-average the checkpoint keeps the last step's weights (to resume) and their
-    average, which differs from them; eval.load_checkpoint and --init read the average."""
-    import eval as ev
-    train.main(MICRO + ["--out_dir", str(tmp_path / "a"), "--max_steps", "3", "--lr", "1e-2",
-                        "--warmup_steps", "0", "--weight_average", "0.5"])
-    state = torch.load(tmp_path / "a" / "ckpt.pt", weights_only=True)
-    last, average = state["model"], state["average"]
-    assert last.keys() == average.keys()
-    assert max((last[k] - average[k]).abs().max().item() for k in last if last[k].numel()) > 1e-4
-    model, _ = ev.load_checkpoint(tmp_path / "a" / "ckpt.pt", torch.device("cpu"))
-    assert all(torch.equal(v, average[k]) for k, v in model.state_dict().items())
-    train.main(MICRO + ["--out_dir", str(tmp_path / "b"), "--max_steps", "1", "--lr", "1e-12",
-                        "--init", str(tmp_path / "a" / "ckpt.pt")])
-    started = torch.load(tmp_path / "b" / "ckpt.pt", weights_only=True)["model"]
-    assert all(torch.allclose(started[k], average[k], atol=1e-6) for k in average)
 
 
 def test_train_scenes_picks_the_generator(tmp_path):
