@@ -35,6 +35,10 @@ unless asked for, and every number it changes is reported beside the network's o
      it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
      With --flow-depth-log true its distance counts in log depth instead of pixels
      (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23-7.24).
+     train.py --warp-depth W (tiny_long) adds warp_depth_loss, Monodepth2's inverse warp: each
+     context pixel, lifted with its depth and the flow cameras, must find its own colour in the
+     other views, on every pixel that another view sees, not only the flow's consistent ones
+     (EXPERIMENTS.md 7.31).
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.
 3. A test-time tool, never counted as the network: bundle_adjust, a photometric bundle adjustment
@@ -667,6 +671,42 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
         mean = (sensitivity * keep).sum() / keep.sum().clamp_min(1)
         error = error / sensitivity * mean
     return (error * keep).sum() / keep.sum().clamp_min(1) + gauge
+
+
+def warp_depth_loss(images, depth, K, c2w):
+    """The depth's inverse-warp photometric term (train.py --warp-depth W; SfMLearner, Zhou et al.
+    2017; Monodepth2, Godard et al. 2019): each context pixel, lifted with its depth and the
+    predicted cameras, lands in every other view (context and target), whose image is sampled
+    there (bilinear) and compared with the pixel's own colour (L1, mean over RGB); per pixel the
+    best view counts (Monodepth2's minimum, for occlusions), and pixels that land behind a camera
+    or outside every other image are left out. Unlike flow_depth_loss it holds every pixel, not
+    only the flow's consistent ones, and reads the images, not the flow network's matches. The
+    cameras are fixed, and, as in flow_depth_loss, the gradient that would scale each scene's
+    depth as a whole is taken out, so only the depth's shape learns from it.
+    images (B, V, 3, H, W); depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) -> 0-dim."""
+    B, Vc, H, W = depth.shape
+    V = images.shape[1]
+    log_scale = depth.log().mean((1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
+    depth = depth * (log_scale.detach() - log_scale).exp()  # the same values
+    points = nas3r.lift_depth(depth, K[:, :Vc], c2w[:, :Vc].detach())  # (B, Vc, H, W, 3)
+    u = torch.arange(W, device=depth.device, dtype=depth.dtype) + 0.5
+    v = torch.arange(H, device=depth.device, dtype=depth.dtype)[:, None] + 0.5
+    best = []
+    for c in range(Vc):
+        errors = []
+        for o in (o for o in range(V) if o != c):
+            flow, z = induced_flow(points[:, c], K[:, o], c2w[:, o].detach())  # (B, 2, H, W)
+            grid = torch.stack([2 * (u + flow[:, 0]) / W - 1, 2 * (v + flow[:, 1]) / H - 1],
+                               -1)  # (B, H, W, 2) in grid_sample's [-1, 1]
+            seen = (z > 1e-3) & (grid.abs() < 1).all(-1)  # (B, H, W)
+            warped = F.grid_sample(images[:, o], grid, align_corners=False,
+                                   padding_mode="border")  # (B, 3, H, W)
+            error = (warped - images[:, c]).abs().mean(1)  # (B, H, W)
+            errors.append(torch.where(seen, error, torch.full_like(error, math.inf)))
+        best.append(torch.stack(errors).amin(0))  # (B, H, W)
+    best = torch.stack(best)  # (Vc, B, H, W)
+    seen = torch.isfinite(best)
+    return best[seen].mean() if seen.any() else depth.sum() * 0
 
 
 # ----------------------------------------------------------------------------- a diagnostic

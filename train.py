@@ -1,7 +1,7 @@
 """train.py: NAS3R's self-supervised training, from a CPU demo to the paper's full scale.
 
     python train.py                                  # tiny demo: procedural rooms, 64^2, CPU
-    python train.py --preset tiny_long               # assets/tiny.pt: 1 h 45 min on 2 cores
+    python train.py --preset tiny_long               # assets/tiny.pt: 1 h 22 min on 2 cores
     python train.py --max-steps 2000 --lr 3e-4       # any field below is a flag
     torchrun --nproc_per_node 8 train.py --preset re10k --data data/re10k
 
@@ -108,6 +108,8 @@ class TrainConfig:
     #                                  (beyond_paper.flow_depth_loss); 0: off, as in the paper
     flow_depth_log: bool = False     # --flow-depth: the term's error in units of log depth, not
     #                                  pixels (far points weigh as much as near ones)
+    warp_depth: float = 0.0          # weight of the depth's inverse-warp photometric term
+    #                                  (beyond_paper.warp_depth_loss); 0: off, as in the paper
     oracle: str = ""                 # a diagnostic beyond the paper: "cameras" or "depth" from the
     #                                  ground truth in training (beyond_paper.with_truth); "": none
     # bookkeeping
@@ -124,8 +126,9 @@ class TrainConfig:
     def __post_init__(self):
         positive = ("n_target", "batch_size", "max_steps", "log_every", "ckpt_every",
                     "val_scenes", "lr", "pretrained_lr")
-        at_least_zero = ("ramp_steps", "flow_warmup", "flow_depth", "stop_step", "max_minutes",
-                         "warmup_steps", "val_every", "lpips_weight", "weight_decay", "threads")
+        at_least_zero = ("ramp_steps", "flow_warmup", "flow_depth", "warp_depth", "stop_step",
+                         "max_minutes", "warmup_steps", "val_every", "lpips_weight", "weight_decay",
+                         "threads")
         checks = [(name, getattr(self, name) > 0, "> 0") for name in positive]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in at_least_zero]
         checks += [("n_context", self.n_context >= 1, ">= 1"),
@@ -148,9 +151,9 @@ class TrainConfig:
 
 # The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
 # a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
-# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.25), and
-# "tiny_camera_head" the paper's camera head with the cost volume (--correlation-radius 0
-# --context-baseline 0 is then the paper's model).
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.25),
+# tiny_long the depth's inverse warp too (7.31), and "tiny_camera_head" the paper's camera head
+# with the cost volume (--correlation-radius 0 --context-baseline 0 is then the paper's model).
 def tiny_run(**changes):
     """A tiny run with flow cameras: the flow network alone for flow_warmup steps, then all of
     it with the induced-flow term in log depth; no curriculum (the flow learns from every gap),
@@ -177,7 +180,8 @@ PRESETS = {
     "tiny": (tiny_run(flow_warmup=1200, max_steps=1450, min_lr_ratio=0.3, val_every=290), KNOWN_K,
              FLOW_MEASURES),  # the demo, at most 15 minutes
     "tiny_long": (tiny_run(flow_warmup=5000, max_steps=9000, max_minutes=0.0, ckpt_every=250,
-                           out_dir="runs/tiny_long"), KNOWN_K, FLOW_MEASURES),  # assets/tiny.pt
+                           warp_depth=5.0, out_dir="runs/tiny_long"), KNOWN_K,
+                  FLOW_MEASURES),  # assets/tiny.pt
     "tiny_camera_head": (TrainConfig(out_dir="runs/tiny_camera_head"), {}, TINY_MEASURES),
     "re10k": (paper_run("re10k"), GPU, PAPER),
     "re10k_mast3r": (paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
@@ -818,6 +822,9 @@ def train_step(model, optimizer, batch, lpips, cfg, step):
             term = beyond_paper.flow_depth_loss(flows, out.depth, out.K, out.c2w, middle,
                                                 cfg.flow_depth_log)
             loss, stats["flow_depth_loss"] = loss + cfg.flow_depth * term, term.item()
+        if cfg.warp_depth:  # beyond the paper: the depth's inverse warp into the other views
+            term = beyond_paper.warp_depth_loss(batch.images, out.depth, out.K, out.c2w)
+            loss, stats["warp_depth_loss"] = loss + cfg.warp_depth * term, term.item()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     flow_params = list(flow_net.parameters()) if flow_net is not None else []
@@ -1210,7 +1217,8 @@ def log_line(step, window, skipped, stream, end, cfg, log):
     row = {"step": step, "lr": lr_at(step - 1, cfg), "loss": mean("loss"), "psnr": mean("psnr"),
            "grad_norm": mean("grad_norm"), "skipped": skipped, "ms": ms}
     flow = ""
-    for key, name in (("flow_loss", "flow loss"), ("flow_depth_loss", "flow depth")):
+    for key, name in (("flow_loss", "flow loss"), ("flow_depth_loss", "flow depth"),
+                      ("warp_depth_loss", "warp depth")):
         if key in kept[0]:
             row[key] = mean(key)
             flow += f"{name} {row[key]:.5f} | "

@@ -595,6 +595,39 @@ def test_flow_depth_loss_vanishes_at_the_true_depth_and_pulls_a_wrong_one_back(n
     assert (wrong.grad * wrong).sum() < 0  # a step down the gradient scales the depth up
 
 
+def test_warp_depth_loss_is_least_at_the_true_depth_and_pulls_only_on_its_shape():
+    """With the true cameras, the inverse warp's L1 is lowest at the true depth: a constant map, a
+    depth 1.5 times too far and a noisy one cost more. Its gradient never scales the depth as a
+    whole (cosine with the depth 0), nor reaches the cameras. The target view given twice leaves
+    it as it was, and a target whose camera looks away leaves it as with no target (the per-pixel
+    minimum; pixels that no other view sees are left out)."""
+    ds = data.ProceduralDataset("val", kind="room", n_scenes=2)
+    scenes = [ds.scene(i, [0, 10, 5]) for i in range(2)]
+    batch = data.make_batch(scenes, 2)
+    truth = batch.depth[:, :2]  # (2, 2, H, W)
+    loss = lambda d, images=batch.images, c2w=batch.c2w, K=batch.K: bp.warp_depth_loss(  # noqa
+        images, d, K, c2w)
+    noisy = truth * torch.exp(0.2 * torch.randn(truth.shape,
+                                                generator=torch.Generator().manual_seed(0)))
+    at_truth = loss(truth).item()
+    for wrong in (torch.full_like(truth, truth.median().item()), 1.5 * truth, noisy):
+        assert loss(wrong).item() > 1.3 * at_truth
+    wrong = noisy.clone().requires_grad_()
+    c2w = batch.c2w.clone().requires_grad_()
+    loss(wrong, c2w=c2w).backward()
+    cosine = (wrong.grad * wrong).sum() / (wrong.grad.norm() * wrong.norm())
+    assert abs(cosine) < 1e-4 and c2w.grad is None and wrong.grad.abs().sum() > 0
+    copy = [0, 1, 2, 2]  # the target twice, image and camera: the minimum of the same errors
+    assert loss(truth, batch.images[:, copy], batch.c2w[:, copy], batch.K[:, copy]).item() == \
+        pytest.approx(at_truth, rel=1e-5)
+    two_views = loss(truth, images=batch.images[:, :2]).item()
+    away = batch.c2w.clone()
+    away[:, 2, :3, :3] = -away[:, 2, :3, :3] @ torch.diag(torch.tensor([1.0, -1.0, 1.0]))
+    away[:, 2, :3, 3] += 100.0  # far off and facing away: it sees none of the context pixels
+    assert loss(truth, c2w=away).item() == pytest.approx(
+        loss(truth, images=batch.images[:, :2]).item(), rel=1e-5)
+
+
 @pytest.mark.parametrize("n_context,from_depth", [(2, False), (3, False), (2, True)])
 def test_flow_cameras_replace_the_camera_heads_and_keep_targets_out_of_the_context(n_context,
                                                                                    from_depth):

@@ -484,6 +484,23 @@ def test_flow_depth_log_reaches_the_induced_flow_term(tmp_path, monkeypatch, log
     assert seen == [log_depth] and math.isfinite(stats["flow_depth_loss"])
 
 
+def test_warp_depth_adds_the_inverse_warp_term_after_the_flow_warm_up(tmp_path):
+    """--warp-depth W adds W x beyond_paper.warp_depth_loss to the joint steps' loss, logged as
+    warp_depth_loss; the flow network's warm-up step has none; W 0 (the default) adds nothing."""
+    argv = MICRO + FLOW + ["--out_dir", str(tmp_path), "--warp_depth", "5"]
+    cfg, model, optimizer, stream = model_and_stream(argv)
+    first = train.train_step(model, optimizer, stream.next(0), None, cfg, 0)
+    second = train.train_step(model, optimizer, stream.next(1), None, cfg, 1)
+    assert "warp_depth_loss" not in first and second["warp_depth_loss"] > 0
+    assert second["loss"] == pytest.approx(second["flow_loss"] + 0.1 * second["flow_depth_loss"]
+                                           + 5 * second["warp_depth_loss"]
+                                           + (10 ** (-second["psnr"] / 10)), rel=1e-4)
+    cfg, model, optimizer, stream = model_and_stream(MICRO + FLOW + ["--out_dir", str(tmp_path)])
+    assert "warp_depth_loss" not in train.train_step(model, optimizer, stream.next(1), None, cfg, 1)
+    with pytest.raises(ValueError, match="--warp-depth"):
+        train.TrainConfig(warp_depth=-1.0)
+
+
 def test_the_shipped_checkpoint_is_the_long_preset():
     """assets/tiny.pt is `python train.py --preset tiny_long` to its end: its recorded model,
     measures and training fields are the preset's, apart from bookkeeping (where it wrote, how
