@@ -35,9 +35,9 @@ unless asked for, and every number it changes is reported beside the network's o
      it also holds that free scale at the middle of the depth range, where the sigmoid is steep.
      With --flow-depth-log true its distance counts in log depth instead of pixels
      (flow_per_log_depth), so that far points weigh as much as near ones (EXPERIMENTS.md 7.23-7.24).
-     train.py --warp-depth W (tiny_long) adds warp_depth_loss, Monodepth2's inverse warp: each
-     context pixel, lifted with its depth and the flow cameras, must find its own colour in the
-     other views, on every pixel that another view sees, not only the flow's consistent ones
+     train.py --warp-depth W (the tiny runs: 5) adds warp_depth_loss, Monodepth2's inverse warp:
+     each context pixel, lifted with its depth and the flow cameras, must find its own colour in
+     the other views, on every pixel that another view sees, not only the flow's consistent ones
      (EXPERIMENTS.md 7.31).
 2. A diagnostic, never a method: with_truth replaces the cameras or the depth by the ground
    truth during training (train.py --oracle cameras|depth), to find which half fails to learn.

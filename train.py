@@ -151,15 +151,15 @@ class TrainConfig:
 
 # The runs: (TrainConfig, NAS3RConfig overrides, beyond_paper.TinyScaleConfig), the tiny ones on
 # a CPU and the paper's at full scale. Only the tiny runs use measures beyond the paper: "tiny"
-# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras (EXPERIMENTS.md 7.18-7.25),
-# tiny_long the depth's inverse warp too (7.31), and "tiny_camera_head" the paper's camera head
-# with the cost volume (--correlation-radius 0 --context-baseline 0 is then the paper's model).
+# (the demo) and "tiny_long" (assets/tiny.pt) the flow cameras and the depth's inverse warp
+# (EXPERIMENTS.md 7.18-7.25, 7.31), and "tiny_camera_head" the paper's camera head with the cost
+# volume (--correlation-radius 0 --context-baseline 0 is then the paper's model).
 def tiny_run(**changes):
     """A tiny run with flow cameras: the flow network alone for flow_warmup steps, then all of
-    it with the induced-flow term in log depth; no curriculum (the flow learns from every gap),
-    lr 1e-3."""
-    return TrainConfig(**{**dict(curriculum="none", lr=1e-3, flow_depth=0.1, flow_depth_log=True),
-                          **changes})
+    it with the induced-flow term in log depth and the depth's inverse warp; no curriculum (the
+    flow learns from every gap), lr 1e-3."""
+    return TrainConfig(**{**dict(curriculum="none", lr=1e-3, flow_depth=0.1, flow_depth_log=True,
+                                 warp_depth=5.0), **changes})
 
 
 def paper_run(name, **changes):
@@ -180,8 +180,7 @@ PRESETS = {
     "tiny": (tiny_run(flow_warmup=1200, max_steps=1450, min_lr_ratio=0.3, val_every=290), KNOWN_K,
              FLOW_MEASURES),  # the demo, at most 15 minutes
     "tiny_long": (tiny_run(flow_warmup=5000, max_steps=9000, max_minutes=0.0, ckpt_every=250,
-                           warp_depth=5.0, out_dir="runs/tiny_long"), KNOWN_K,
-                  FLOW_MEASURES),  # assets/tiny.pt
+                           out_dir="runs/tiny_long"), KNOWN_K, FLOW_MEASURES),  # assets/tiny.pt
     "tiny_camera_head": (TrainConfig(out_dir="runs/tiny_camera_head"), {}, TINY_MEASURES),
     "re10k": (paper_run("re10k"), GPU, PAPER),
     "re10k_mast3r": (paper_run("re10k_mast3r", model="mast3r", ramp_steps=150_000,
