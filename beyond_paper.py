@@ -634,6 +634,14 @@ def flow_per_log_depth(depth, K, c2w, partner, flow):
         return ((moved - flow).norm(dim=1) / math.log(1.01)).clamp_min(0.5)
 
 
+def shape_only(depth):
+    """The depth (B, Vc, H, W) with the same values, but no gradient along each scene's scale as a
+    whole (the cameras' scale is the depth's, or fixed): the depth terms below teach its shape.
+    Also returns the log of each scene's geometric-mean depth, (B, 1, 1, 1), with its gradient."""
+    log_scale = depth.log().mean((1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
+    return depth * (log_scale.detach() - log_scale).exp(), log_scale
+
+
 def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
     """The depth's induced-flow term (train.py --flow-depth W, FlowMap's loss, Smith et al. 2024):
     each context view's depth, lifted with the flow cameras, must move its pixels where the flow
@@ -652,9 +660,8 @@ def flow_depth_loss(flows, depth, K, c2w, middle=None, log_depth=False):
     flows: flow_loss's (forward view 0 -> v, backward v -> 0), each (B, V - 1, 2, H, W);
     depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) the prediction's -> 0-dim."""
     B, Vc, H, W = depth.shape
-    log_scale = depth.log().mean((1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
+    depth, log_scale = shape_only(depth)
     gauge = 0.0 if middle is None else (log_scale - math.log(middle)).square().mean()
-    depth = depth * (log_scale.detach() - log_scale).exp()  # the same values
     partner = [1] + [0] * (Vc - 1)
     forward, backward = flows  # view 0 -> 1 is view 0's to its partner, v -> 0 view v's
     # (B Vc, 2, H, W) each: every context view's flow to its partner, and back
@@ -686,15 +693,14 @@ def warp_depth_loss(images, depth, K, c2w):
     images (B, V, 3, H, W); depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) -> 0-dim."""
     B, Vc, H, W = depth.shape
     V = images.shape[1]
-    log_scale = depth.log().mean((1, 2, 3), keepdim=True)  # (B, 1, 1, 1)
-    depth = depth * (log_scale.detach() - log_scale).exp()  # the same values
+    depth, _ = shape_only(depth)
     points = nas3r.lift_depth(depth, K[:, :Vc], c2w[:, :Vc].detach())  # (B, Vc, H, W, 3)
     u = torch.arange(W, device=depth.device, dtype=depth.dtype) + 0.5
     v = torch.arange(H, device=depth.device, dtype=depth.dtype)[:, None] + 0.5
     best = []
     for c in range(Vc):
         errors = []
-        for o in (o for o in range(V) if o != c):
+        for o in [o for o in range(V) if o != c]:  # every other view, context or target
             flow, z = induced_flow(points[:, c], K[:, o], c2w[:, o].detach())  # (B, 2, H, W)
             grid = torch.stack([2 * (u + flow[:, 0]) / W - 1, 2 * (v + flow[:, 1]) / H - 1],
                                -1)  # (B, H, W, 2) in grid_sample's [-1, 1]

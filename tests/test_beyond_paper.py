@@ -624,8 +624,7 @@ def test_warp_depth_loss_is_least_at_the_true_depth_and_pulls_only_on_its_shape(
     away = batch.c2w.clone()
     away[:, 2, :3, :3] = -away[:, 2, :3, :3] @ torch.diag(torch.tensor([1.0, -1.0, 1.0]))
     away[:, 2, :3, 3] += 100.0  # far off and facing away: it sees none of the context pixels
-    assert loss(truth, c2w=away).item() == pytest.approx(
-        loss(truth, images=batch.images[:, :2]).item(), rel=1e-5)
+    assert loss(truth, c2w=away).item() == pytest.approx(two_views, rel=1e-5)
 
 
 @pytest.mark.parametrize("n_context,from_depth", [(2, False), (3, False), (2, True)])
