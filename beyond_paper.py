@@ -691,28 +691,29 @@ def warp_depth_loss(images, depth, K, c2w):
     cameras are fixed, and, as in flow_depth_loss, the gradient that would scale each scene's
     depth as a whole is taken out, so only the depth's shape learns from it.
     images (B, V, 3, H, W); depth (B, Vc, H, W); K, c2w (B, V, 3 or 4, ...) -> 0-dim."""
-    B, Vc, H, W = depth.shape
+    Vc, H, W = depth.shape[1:]
     V = images.shape[1]
     depth, _ = shape_only(depth)
     points = nas3r.lift_depth(depth, K[:, :Vc], c2w[:, :Vc].detach())  # (B, Vc, H, W, 3)
-    u = torch.arange(W, device=depth.device, dtype=depth.dtype) + 0.5
-    v = torch.arange(H, device=depth.device, dtype=depth.dtype)[:, None] + 0.5
+    u = torch.arange(W, device=depth.device, dtype=depth.dtype) + 0.5  # (W,) pixel centres
+    v = torch.arange(H, device=depth.device, dtype=depth.dtype)[:, None] + 0.5  # (H, 1)
     best = []
     for c in range(Vc):
         errors = []
         for o in [o for o in range(V) if o != c]:  # every other view, context or target
             flow, z = induced_flow(points[:, c], K[:, o], c2w[:, o].detach())  # (B, 2, H, W)
+            # where each pixel lands in view o, pixel centre + flow, in grid_sample's [-1, 1]
             grid = torch.stack([2 * (u + flow[:, 0]) / W - 1, 2 * (v + flow[:, 1]) / H - 1],
-                               -1)  # (B, H, W, 2) in grid_sample's [-1, 1]
+                               -1)  # (B, H, W, 2)
             seen = (z > 1e-3) & (grid.abs() < 1).all(-1)  # (B, H, W)
             warped = F.grid_sample(images[:, o], grid, align_corners=False,
                                    padding_mode="border")  # (B, 3, H, W)
             error = (warped - images[:, c]).abs().mean(1)  # (B, H, W)
             errors.append(torch.where(seen, error, torch.full_like(error, math.inf)))
         best.append(torch.stack(errors).amin(0))  # (B, H, W)
-    best = torch.stack(best)  # (Vc, B, H, W)
-    seen = torch.isfinite(best)
-    return best[seen].mean() if seen.any() else depth.sum() * 0
+    best = torch.stack(best)  # (Vc, B, H, W); inf where no other view sees the pixel
+    held = torch.isfinite(best)
+    return best[held].mean() if held.any() else depth.sum() * 0  # 0, still in the graph
 
 
 # ----------------------------------------------------------------------------- a diagnostic
